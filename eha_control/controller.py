@@ -1,0 +1,262 @@
+"""Flatness-based cascade position controller of Suh & Kim (2020) — pure Python, no ROS.
+
+Signs re-derived from the model (the extracted paper lost them) and proven in
+``test/test_controller.py`` (closed-loop error dynamics eq. (17) at random states, k, b != 0):
+
+    x3d  = (m x1d'' + b x1d' + k x1d) / A                                   (9)
+    e1 = x1 - x1d,  x2* = x1d' - K1 e1,  e2 = x2 - x2*,  e3 = x3 - x3*      (10)
+    h    = [(k - b K1 + m K1^2) e1 + (b - m K1 - m K2) e2 + tau_L] / A     (14)
+    x3*  = x3d + h
+    u    = [alpha x2 + beta x3 - K3 e3 + x3*'] / (gamma kv sqrt(Ps - sgn(u) x3))   (11)
+
+giving  e1' = -K1 e1 + e2,  e2' = -K2 e2 + (A/m) e3,  e3' = -K3 e3.            (17)
+
+x3*' is computed analytically: x1d''' from the reference, x2' from the model with the
+estimated load, tau_L' = mL_hat cos(d x1) d x2 (the observer's own model-predicted mL_hat'
+is exactly zero, see ``observer.py``).
+
+The same closed loop written as a third-order state feedback on E1 = x1 - x1d,
+E2 = x2 - x1d', E3 = x2'(model) - x1d'' has characteristic polynomial
+s^3 + s1 s^2 + s2 s + s3 with s1 = K1+K2+K3, s2 = K1K2+K1K3+K2K3, s3 = K1K2K3 (``sigma_law``);
+that form also admits complex pole pairs, which the 1 kHz design uses.
+
+Sampled implementation (``Controller``): Remark 2's previous-sample sign of u (or, with
+``sign_mode='numerator'``, the exact sign: the denominator is positive, so sgn(u) is the
+sign of the bracket); optional compensation of ``delay`` samples of transport delay by
+predicting the state with the controller's model over the commands already in flight and
+evaluating the law at the time the new command will act (reference lead); current limit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from eha_control.model import EHAParams, ETDIntegrator, orifice_root
+from eha_control.observer import LoadObserver, ObserverGains
+
+__all__ = [
+    'CascadeGains',
+    'Controller',
+    'ControllerConfig',
+    'LawOutput',
+    'cascade_law',
+    'sigma_from_gains',
+    'sigma_from_poles',
+    'sigma_law',
+]
+
+RefSample = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class CascadeGains:
+    K1: float = 200.0
+    K2: float = 3000.0
+    K3: float = 10000.0
+
+
+@dataclass
+class LawOutput:
+    """Everything the law computed at one sample (for logging and topics)."""
+
+    u: float = 0.0  #: valve current before limiting [A]
+    bracket: float = 0.0  #: numerator of eq. (11) [Pa/s]
+    e1: float = 0.0  #: position error [m]
+    e2: float = 0.0  #: velocity error (cascade form) [m/s]
+    e3: float = 0.0  #: pressure error [Pa]
+    x3_star: float = 0.0  #: desired load pressure x3* [Pa]
+    tau_hat: float = 0.0  #: estimated load force [N]
+
+
+def sigma_from_gains(g: CascadeGains) -> tuple[float, float, float]:
+    """Characteristic-polynomial coefficients of (s + K1)(s + K2)(s + K3)."""
+    k1, k2, k3 = g.K1, g.K2, g.K3
+    return (k1 + k2 + k3, k1 * k2 + k1 * k3 + k2 * k3, k1 * k2 * k3)
+
+
+def sigma_from_poles(real: float, wn: float, zeta: float) -> tuple[float, float, float]:
+    """Coefficients of (s + real)(s^2 + 2 zeta wn s + wn^2)."""
+    a, b = 2.0 * zeta * wn, wn * wn
+    return (real + a, real * a + b, real * b)
+
+
+def cascade_law(
+    p: EHAParams,
+    g: CascadeGains,
+    x1: float,
+    x2: float,
+    x3: float,
+    ref: RefSample,
+    mL_hat: float,
+    sign_u: float,
+    out: LawOutput | None = None,
+) -> LawOutput:
+    """Eq. (9), (10), (14), (11) literally, for a state, a reference sample and mL_hat."""
+    out = out if out is not None else LawOutput()
+    r0, r1, r2, r3 = ref
+    m, a_, k, b = p.m, p.A, p.k, p.b
+    k1, k2, k3 = g.K1, g.K2, g.K3
+    s_dx1, c_dx1 = math.sin(p.d * x1), math.cos(p.d * x1)
+    tau = mL_hat * s_dx1
+    x3d = (m * r2 + b * r1 + k * r0) / a_
+    x3d_dot = (m * r3 + b * r2 + k * r1) / a_
+    e1 = x1 - r0
+    e2 = x2 - (r1 - k1 * e1)
+    c1 = k - b * k1 + m * k1 * k1
+    c2 = b - m * k1 - m * k2
+    x3s = x3d + (c1 * e1 + c2 * e2 + tau) / a_
+    e3 = x3 - x3s
+    x2_dot = (-k * x1 - b * x2 + a_ * x3 - tau) / m
+    e1_dot = x2 - r1
+    e2_dot = x2_dot - r2 + k1 * e1_dot
+    tau_dot = mL_hat * c_dx1 * p.d * x2
+    x3s_dot = x3d_dot + (c1 * e1_dot + c2 * e2_dot + tau_dot) / a_
+    bracket = p.alpha * x2 + p.beta * x3 - k3 * e3 + x3s_dot
+    root = orifice_root(p, x3, sign_u)
+    out.u = bracket / (p.valve_gain * root) if root > 0.0 else 0.0
+    out.bracket, out.e1, out.e2, out.e3, out.x3_star, out.tau_hat = bracket, e1, e2, e3, x3s, tau
+    return out
+
+
+def sigma_law(
+    p: EHAParams,
+    sigma: tuple[float, float, float],
+    x1: float,
+    x2: float,
+    x3: float,
+    ref: RefSample,
+    mL_hat: float,
+    sign_u: float,
+    out: LawOutput | None = None,
+) -> LawOutput:
+    """The same law as state feedback on (E1, E2, E3): x1''' = x1d''' - s1 E3 - s2 E2 - s3 E1.
+
+    With sigma = ``sigma_from_gains(g)`` it returns the same current as ``cascade_law``.
+    ``e2``/``e3``/``x3_star`` are reported in the cascade's meaning with K1 = 0
+    (e2 = x2 - x1d', x3_star = pressure that would give the desired acceleration).
+    """
+    out = out if out is not None else LawOutput()
+    r0, r1, r2, r3 = ref
+    m, a_, k, b = p.m, p.A, p.k, p.b
+    s1, s2, s3 = sigma
+    s_dx1, c_dx1 = math.sin(p.d * x1), math.cos(p.d * x1)
+    tau = mL_hat * s_dx1
+    x2_dot = (-k * x1 - b * x2 + a_ * x3 - tau) / m
+    e1, e2, e3 = x1 - r0, x2 - r1, x2_dot - r2
+    jerk = r3 - s1 * e3 - s2 * e2 - s3 * e1
+    tau_dot = mL_hat * c_dx1 * p.d * x2
+    x3_dot = (m * jerk + k * x2 + b * x2_dot + tau_dot) / a_
+    bracket = x3_dot + p.alpha * x2 + p.beta * x3
+    root = orifice_root(p, x3, sign_u)
+    out.u = bracket / (p.valve_gain * root) if root > 0.0 else 0.0
+    out.bracket, out.e1, out.e2, out.tau_hat = bracket, e1, e2, tau
+    out.x3_star = (m * r2 + k * x1 + b * x2 + tau) / a_
+    out.e3 = x3 - out.x3_star
+    return out
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Validated controller configuration (see ``eha_control.params`` for ranges)."""
+
+    model: EHAParams = field(default_factory=EHAParams)
+    gains: CascadeGains = field(default_factory=CascadeGains)
+    #: 'cascade' (paper's K1..K3) or 'poles' ((s + pole_real)(s^2 + 2 zeta wn s + wn^2))
+    design: str = 'cascade'
+    pole_real: float = 0.0
+    pole_wn: float = 0.0
+    pole_zeta: float = 0.0
+    observer: bool = True
+    observer_gains: ObserverGains = field(default_factory=ObserverGains)
+    mL_init: float = 0.0
+    sign_mode: str = 'previous'  #: 'previous' (Remark 2) or 'numerator' (exact)
+    rate_hz: float = 1000.0
+    delay_comp: int = 0  #: samples of transport delay compensated by prediction
+    lead_s: float = 0.0  #: extra reference lead beyond the compensated delay [s]
+    i_max: float = 0.05  #: current limit [A]
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def sigma(self) -> tuple[float, float, float]:
+        if self.design == 'poles':
+            return sigma_from_poles(self.pole_real, self.pole_wn, self.pole_zeta)
+        return sigma_from_gains(self.gains)
+
+
+class Controller:
+    """One sampled controller: observer + cascade law + delay compensation + current limit.
+
+    Call ``step(t, y1, y2, y3, ref)`` once per sample with the measured state at time ``t``
+    and ``ref`` = the reference at ``ref_time(t)``; it returns the current to send [A].
+    """
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        self.cfg = cfg
+        self.dt = cfg.dt
+        self.observer = LoadObserver(cfg.model, cfg.observer_gains, cfg.mL_init)
+        self._sigma = cfg.sigma
+        self._use_sigma = cfg.design == 'poles'
+        self._predictor = ETDIntegrator(cfg.model, self.dt) if cfg.delay_comp > 0 else None
+        self.out = LawOutput()
+        self.reset()
+
+    def reset(self) -> None:
+        self.observer.reset()
+        self.u_prev = 0.0
+        self.mL_hat = self.cfg.mL_init
+        self.pending: deque[float] = deque([0.0] * self.cfg.delay_comp)
+        self.predicted = (0.0, 0.0, 0.0)
+
+    def ref_time(self, t: float) -> float:
+        """The time whose reference sample ``step`` needs for the state sampled at ``t``."""
+        return t + self.cfg.delay_comp * self.dt + self.cfg.lead_s
+
+    def predict(self, t: float, x1: float, x2: float, x3: float) -> tuple[float, float, float]:
+        """State at t + delay_comp*dt under the commands already sent (controller's model)."""
+        if self._predictor is None:
+            return (x1, x2, x3)
+        mL_hat = self.mL_hat
+        d = self.cfg.model.d
+
+        def tau(_t: float, q1: float) -> float:
+            return mL_hat * math.sin(d * q1)
+
+        for i, u in enumerate(self.pending):
+            x1, x2, x3 = self._predictor.step(t + i * self.dt, x1, x2, x3, u, tau)
+        return (x1, x2, x3)
+
+    def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float:
+        cfg = self.cfg
+        if cfg.observer:
+            self.mL_hat = self.observer.update(y1, y2, y3, self.dt)
+        x1, x2, x3 = self.predict(t, y1, y2, y3)
+        self.predicted = (x1, x2, x3)
+        if cfg.sign_mode == 'numerator':
+            sign_u = 1.0
+            law = self._law(x1, x2, x3, ref, sign_u)
+            if law.bracket < 0.0:
+                law = self._law(x1, x2, x3, ref, -1.0)
+        else:
+            sign_u = -1.0 if self.u_prev < 0.0 else 1.0
+            law = self._law(x1, x2, x3, ref, sign_u)
+        u = law.u
+        if not math.isfinite(u):
+            u = 0.0
+        lim = cfg.i_max
+        u = lim if u > lim else (-lim if u < -lim else u)
+        self.u_prev = u
+        if self._predictor is not None:
+            self.pending.append(u)
+            self.pending.popleft()
+        return u
+
+    def _law(self, x1: float, x2: float, x3: float, ref: RefSample, sign_u: float) -> LawOutput:
+        p = self.cfg.model
+        if self._use_sigma:
+            return sigma_law(p, self._sigma, x1, x2, x3, ref, self.mL_hat, sign_u, self.out)
+        return cascade_law(p, self.cfg.gains, x1, x2, x3, ref, self.mL_hat, sign_u, self.out)

@@ -1,0 +1,380 @@
+"""Parameter schema, YAML loading and validation — shared by the CLI and the ROS nodes.
+
+One params file configures every node: ``eha_sim:``, ``eha_controller:``, ``eha_reference:``
+sections with ``ros__parameters:``, shared values under ``/**:``.  Each parameter has one
+``Spec`` here (type, default, allowed range, description, unit); the ROS nodes turn the same
+specs into ``ParameterDescriptor``s and guard live changes with the same ``check``.  Pure
+Python: no rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from eha_control.controller import CascadeGains, ControllerConfig
+from eha_control.model import EHAParams
+from eha_control.observer import ObserverGains
+from eha_control.reference import Reference, make_reference
+
+__all__ = [
+    'NODES',
+    'ParamError',
+    'SCHEMA',
+    'Spec',
+    'check',
+    'config_path',
+    'controller_config',
+    'load_params',
+    'parse_override',
+    'plant_config',
+    'reference_from',
+]
+
+NODES = ('eha_sim', 'eha_controller', 'eha_reference')
+INF = math.inf
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads ``3.2e10`` as a float (YAML 1.2, as rcl's parser does)."""
+
+
+_Loader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+][0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$''', re.X),
+    list('-+0123456789.'),
+)
+
+
+class ParamError(ValueError):
+    """A parameter is unknown, of the wrong type, or out of its allowed range."""
+
+
+@dataclass(frozen=True)
+class Spec:
+    type: type
+    default: Any
+    description: str
+    unit: str = ''
+    lo: float = -INF
+    hi: float = INF
+    lo_open: bool = False  #: the lower bound itself is not allowed
+    choices: tuple[Any, ...] = ()
+    odd: bool = False
+    read_only: bool = False
+
+    def range_text(self) -> str:
+        if self.choices:
+            return 'one of ' + ', '.join(repr(c) for c in self.choices)
+        if self.type is bool:
+            return 'true or false'
+        if self.type is str:
+            return 'a non-empty string'
+        left = '(' if self.lo_open else '['
+        lo = '-inf' if self.lo == -INF else f'{self.lo:g}'
+        hi = 'inf' if self.hi == INF else f'{self.hi:g}'
+        kind = 'odd integer' if self.odd else ('integer' if self.type is int else 'float')
+        return f'{kind} in {left}{lo}, {hi}]'
+
+
+def _f(default: float, desc: str, unit: str = '', lo: float = -INF, hi: float = INF,
+       lo_open: bool = False, read_only: bool = False) -> Spec:
+    return Spec(float, default, desc, unit, lo, hi, lo_open, read_only=read_only)
+
+
+def _pos(default: float, desc: str, unit: str = '', hi: float = INF) -> Spec:
+    return _f(default, desc, unit, 0.0, hi, lo_open=True)
+
+
+def _nonneg(default: float, desc: str, unit: str = '', hi: float = INF) -> Spec:
+    return _f(default, desc, unit, 0.0, hi)
+
+
+_P = EHAParams()
+
+
+def _model_specs(whose: str) -> dict[str, Spec]:
+    return {
+        'm': _pos(_P.m, f'{whose} moving mass m', 'kg'),
+        'A': _pos(_P.A, f'{whose} piston area A', 'm^2'),
+        'k': _nonneg(_P.k, f'{whose} load spring constant k', 'N/m'),
+        'b': _nonneg(_P.b, f'{whose} viscous damping b', 'N s/m'),
+        'alpha': _pos(_P.alpha, f'{whose} alpha = 4 beta_e A / V_t', 'Pa/m'),
+        'beta': _nonneg(_P.beta, f'{whose} beta = 4 beta_e C_tl / V_t', '1/s'),
+        'gamma': _pos(_P.gamma, f'{whose} gamma = 4 beta_e C_d w / (V_t sqrt(rho))',
+                      'Pa^0.5/(m s)'),
+        'kv': _pos(_P.kv, f'{whose} valve spool gain kv (paper: 1.3333e-5 m/mA)', 'm/A'),
+        'Ps': _pos(_P.Ps, f'{whose} supply pressure Ps', 'Pa'),
+        'd': _pos(_P.d, f'{whose} load factor d in tau_L = mL sin(d x1)', 'rad/m'),
+    }
+
+
+_SHARED = {
+    'rate_hz': _f(1000.0, 'control/sample rate', 'Hz', 1.0, 1.0e6, read_only=True),
+    'joint_name': Spec(str, 'eha_joint', 'name of the joint in JointState messages',
+                       read_only=True),
+}
+
+SCHEMA: dict[str, dict[str, Spec]] = {
+    'eha_sim': {
+        **_SHARED,
+        **_model_specs('plant'),
+        'mL': _nonneg(98.0, 'load amplitude mL (case 2: mean amplitude)', 'N'),
+        'load_case': Spec(int, 1, '1: constant mL, 2: mL (1 + sin(2 pi f t))', '', 1, 2),
+        'mL_mod_freq_hz': _nonneg(3.0, 'case-2 modulation frequency f', 'Hz'),
+        'noise': Spec(bool, True, 'add Gaussian sensor noise'),
+        'seed': Spec(int, 0, 'noise random seed', '', 0, 2**32 - 1),
+        'position_range': _pos(0.1, 'position sensor range (sigma = frac * range)', 'm'),
+        'pressure_range': _pos(1.0e7, 'pressure sensor range (sigma = frac * range)', 'Pa'),
+        'position_noise_frac': _nonneg(0.00035, 'position noise sigma / range'),
+        'pressure_noise_frac': _nonneg(0.0015, 'pressure noise sigma / range'),
+        'velocity_noise_std': _nonneg(0.0, 'velocity noise sigma', 'm/s'),
+        'max_step': _f(2.0e-5, 'largest plant integration step', 's', 0.0, 1.0e-3, lo_open=True),
+        'i_max': _pos(0.05, 'valve current limit applied by the plant', 'A'),
+    },
+    'eha_controller': {
+        **_SHARED,
+        **_model_specs('controller model:'),
+        'design': Spec(str, 'cascade', "'cascade': gains K1, K2, K3 (paper); 'poles': "
+                       '(s + pole_real)(s^2 + 2 pole_zeta pole_wn s + pole_wn^2)', '',
+                       choices=('cascade', 'poles')),
+        'K1': _pos(200.0, 'position gain K1 (cascade design)', '1/s'),
+        'K2': _pos(3000.0, 'velocity gain K2 (cascade design)', '1/s'),
+        'K3': _pos(10000.0, 'pressure gain K3 (cascade design)', '1/s'),
+        'pole_real': _pos(50.0, 'real closed-loop pole (poles design)', 'rad/s'),
+        'pole_wn': _pos(100.0, 'natural frequency of the pole pair (poles design)', 'rad/s'),
+        'pole_zeta': _pos(0.7, 'damping of the pole pair (poles design)'),
+        'observer': Spec(bool, True, 'estimate mL with the load-torque observer eq. (18)'),
+        'Ka': _pos(30000.0, 'observer gain Ka'),
+        'mu': Spec(int, 1, 'observer exponent mu (positive odd integer)', '', 1, 15, odd=True),
+        'mL_init': _nonneg(0.0, 'initial load amplitude estimate', 'N'),
+        'sign_mode': Spec(str, 'previous', "sgn(u) in eq. (11): 'previous' sample (Remark 2) "
+                          "or 'numerator' (exact: the sign of the bracket)", '',
+                          choices=('previous', 'numerator')),
+        'delay_comp': Spec(int, 0, 'samples of transport delay compensated by prediction',
+                           '', 0, 10),
+        'lead_s': _nonneg(0.0, 'extra reference lead beyond the compensated delay', 's', 0.1),
+        'i_max': _pos(0.05, 'controller current limit', 'A'),
+    },
+    'eha_reference': {
+        **_SHARED,
+        'profile': Spec(str, 'sine', 'reference profile', '', choices=('sine', 'step',
+                                                                        'constant')),
+        'amplitude': _f(0.015, 'sine: amplitude a in a (1 - e^{-c t}) sin(2 pi f t)', 'm',
+                        -0.05, 0.05),
+        'frequency_hz': _nonneg(1.0, 'sine: frequency f', 'Hz', 50.0),
+        'rise_rate': _nonneg(10.0, 'sine: envelope rate c', '1/s'),
+        'step_height': _f(0.01, 'step: height', 'm', -0.05, 0.05),
+        'step_time': _nonneg(0.2, 'step: start time', 's'),
+        'step_duration': _pos(0.3, 'step: transition duration (septic, C^3)', 's'),
+        'position': _f(0.0, 'constant: position; step: start position', 'm', -0.05, 0.05),
+        'preview': Spec(int, 20, 'reference points per message (1 per sample, from the stamp)',
+                        '', 1, 1000),
+    },
+}
+
+
+def check(node: str, name: str, value: Any, source: str = '<value>') -> Any:
+    """Return ``value`` if valid for ``node.name``, else raise ``ParamError`` saying why."""
+    specs = SCHEMA.get(node)
+    if specs is None:
+        msg = f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
+        raise ParamError(msg)
+    spec = specs.get(name)
+    if spec is None:
+        msg = (f'{source}: unknown parameter {node}.{name}; known for {node}: '
+               f'{", ".join(sorted(specs))}')
+        raise ParamError(msg)
+    where = f'{source}: {node}.{name} = {value!r}'
+    if spec.type is float:
+        if isinstance(value, bool) or not isinstance(value, float):
+            hint = f' (write {value}.0)' if isinstance(value, int) and not isinstance(
+                value, bool) else ''
+            msg = f'{where} has the wrong type: expected {spec.range_text()}{hint}'
+            raise ParamError(msg)
+    elif spec.type is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            msg = f'{where} has the wrong type: expected {spec.range_text()}'
+            raise ParamError(msg)
+    elif not isinstance(value, spec.type):
+        msg = f'{where} has the wrong type: expected {spec.range_text()}'
+        raise ParamError(msg)
+    if spec.choices and value not in spec.choices:
+        msg = f'{where} is not allowed: expected {spec.range_text()}'
+        raise ParamError(msg)
+    if spec.type is str and not value:
+        msg = f'{where} is not allowed: expected {spec.range_text()}'
+        raise ParamError(msg)
+    if spec.type in (int, float):
+        bad = not math.isfinite(value) or value > spec.hi or value < spec.lo or (
+            spec.lo_open and value <= spec.lo)
+        if spec.odd and value % 2 != 1:
+            bad = True
+        if bad:
+            msg = f'{where} is out of range: expected {spec.range_text()}'
+            raise ParamError(msg)
+    return value
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    return {node: {n: s.default for n, s in specs.items()} for node, specs in SCHEMA.items()}
+
+
+def load_params(path: str | Path | None) -> dict[str, dict[str, Any]]:
+    """Load a ROS 2 params YAML into ``{node: {name: value}}`` over the defaults, validated.
+
+    ``/**`` values apply to every node that declares them; a node's own section wins.
+    Sections for nodes this package does not know (e.g. a hardware driver's) are ignored.
+    """
+    out = defaults()
+    if path is None:
+        return out
+    path = Path(path)
+    source = str(path)
+    try:
+        doc = yaml.load(path.read_text(encoding='utf-8'), Loader=_Loader)  # noqa: S506
+    except OSError as exc:
+        msg = f'{source}: cannot read params file: {exc.strerror}'
+        raise ParamError(msg) from exc
+    except yaml.YAMLError as exc:
+        msg = f'{source}: not valid YAML: {exc}'
+        raise ParamError(msg) from exc
+    if doc is None:
+        return out
+    if not isinstance(doc, dict):
+        msg = f'{source}: expected a mapping of node names to ros__parameters'
+        raise ParamError(msg)
+    shared: dict[str, Any] = {}
+    per_node: dict[str, dict[str, Any]] = {}
+    for key, section in doc.items():
+        if not isinstance(section, dict) or not isinstance(section.get('ros__parameters'), dict):
+            msg = f'{source}: section {key!r} must contain a ros__parameters mapping'
+            raise ParamError(msg)
+        values = section['ros__parameters']
+        name = str(key).lstrip('/')
+        if name == '**':
+            shared.update(values)
+        elif name in SCHEMA:
+            per_node[name] = values
+    for name, value in shared.items():
+        users = [n for n in NODES if name in SCHEMA[n]]
+        if not users:
+            msg = f'{source}: unknown shared parameter /**.{name}'
+            raise ParamError(msg)
+        for node in users:
+            out[node][name] = check(node, name, value, source)
+    for node, values in per_node.items():
+        for name, value in values.items():
+            out[node][name] = check(node, name, value, source)
+    return out
+
+
+def parse_override(text: str, params: dict[str, dict[str, Any]]) -> None:
+    """Apply ``NODE.PARAM=VALUE`` (value parsed by the parameter's type) to ``params``."""
+    source = f'--set {text}'
+    if '=' not in text or '.' not in text.split('=', 1)[0]:
+        msg = f'{source}: expected NODE.PARAM=VALUE, e.g. eha_controller.K1=100.0'
+        raise ParamError(msg)
+    key, raw = text.split('=', 1)
+    node, name = key.split('.', 1)
+    spec = SCHEMA.get(node, {}).get(name)
+    if spec is None:
+        check(node, name, None, source)  # raises with the known names
+        raise AssertionError  # pragma: no cover
+    value: Any
+    try:
+        if spec.type is bool:
+            low = raw.strip().lower()
+            if low not in ('true', 'false', '1', '0', 'on', 'off'):
+                raise ValueError(raw)
+            value = low in ('true', '1', 'on')
+        elif spec.type is int:
+            value = int(raw)
+        elif spec.type is float:
+            value = float(raw)
+        else:
+            value = raw
+    except ValueError:
+        msg = f'{source}: {node}.{name} = {raw!r} has the wrong type: expected {spec.range_text()}'
+        raise ParamError(msg) from None
+    params[node][name] = check(node, name, value, source)
+
+
+def _model(values: dict[str, Any]) -> EHAParams:
+    return EHAParams(**{n: float(values[n]) for n in EHAParams.__dataclass_fields__})
+
+
+def plant_config(values: dict[str, Any]) -> Any:
+    """``PlantConfig`` from validated ``eha_sim`` parameters."""
+    from eha_sim.plant import LoadProfile, PlantConfig, SensorNoiseConfig
+
+    return PlantConfig(
+        params=_model(values),
+        load=LoadProfile(values['mL'], values['load_case'], values['mL_mod_freq_hz']),
+        noise=SensorNoiseConfig(
+            enabled=values['noise'],
+            seed=values['seed'],
+            position_range=values['position_range'],
+            pressure_range=values['pressure_range'],
+            position_frac=values['position_noise_frac'],
+            pressure_frac=values['pressure_noise_frac'],
+            velocity_std=values['velocity_noise_std'],
+        ),
+        rate_hz=values['rate_hz'],
+        max_step=values['max_step'],
+        i_max=values['i_max'],
+    )
+
+
+def controller_config(values: dict[str, Any]) -> ControllerConfig:
+    """``ControllerConfig`` from validated ``eha_controller`` parameters."""
+    return ControllerConfig(
+        model=_model(values),
+        gains=CascadeGains(values['K1'], values['K2'], values['K3']),
+        design=values['design'],
+        pole_real=values['pole_real'],
+        pole_wn=values['pole_wn'],
+        pole_zeta=values['pole_zeta'],
+        observer=values['observer'],
+        observer_gains=ObserverGains(values['Ka'], values['mu']),
+        mL_init=values['mL_init'],
+        sign_mode=values['sign_mode'],
+        rate_hz=values['rate_hz'],
+        delay_comp=values['delay_comp'],
+        lead_s=values['lead_s'],
+        i_max=values['i_max'],
+    )
+
+
+def reference_from(values: dict[str, Any]) -> Reference:
+    return make_reference(values)
+
+
+def config_path(name: str) -> Path:
+    """Path of a packaged config file (``eha.yaml``, ``paper.yaml``).
+
+    Looks in the source tree (editable install) and then in the ament share directory
+    (colcon install), so it works with ``pip install -e .`` and under ``ros2 run``.
+    """
+    here = Path(__file__).resolve().parent.parent / 'config' / name
+    if here.is_file():
+        return here
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = Path(get_package_share_directory('eha_joint')) / 'config' / name
+        if share.is_file():
+            return share
+    except Exception:  # noqa: BLE001 - ament index absent or package not registered
+        pass
+    msg = f'config file {name!r} not found next to the sources or in share/eha_joint/config'
+    raise ParamError(msg)
