@@ -1,0 +1,301 @@
+"""The eha_joint topic contract: every topic name, message type, field meaning, unit and QoS.
+
+This module is the only place that knows them.  The sim node, the controller, the reference,
+the recorder, the report and any hardware driver import it; the README's "ROS API" table is
+generated from ``TOPICS`` (``python -m eha_msgs_py.contract`` prints it).
+
+Standard messages from common_interfaces only, SI units (REP 103), relative names (REP 135:
+push the nodes into a namespace or remap from outside).  Stamps are the *sample* time the
+values apply to, in the node clock (ROS time; simulated time on /clock in lockstep mode).
+
+Imports message modules (``sensor_msgs`` etc.), not rclpy itself, except for QoS objects,
+which are built lazily by ``qos()``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from builtin_interfaces.msg import Duration, Time
+from diagnostic_msgs.msg import DiagnosticArray
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from eha_msgs_py.units import force_from_pressure, pressure_from_force
+
+__all__ = [
+    'APPLIED_CURRENT',
+    'CLOCK',
+    'CONTROLLER_STATE',
+    'CONTROLLER_SIGNALS',
+    'ContractError',
+    'DIAGNOSTICS',
+    'ESTOP',
+    'GROUND_TRUTH',
+    'GROUND_TRUTH_SIGNALS',
+    'JOINT_STATES',
+    'REFERENCE',
+    'TOPICS',
+    'Topic',
+    'VALVE_COMMAND',
+    'force_from_pressure',
+    'make_command',
+    'make_reference',
+    'make_signals',
+    'make_state',
+    'ns_to_time',
+    'pressure_from_force',
+    'read_command',
+    'read_reference',
+    'read_signals',
+    'read_state',
+    'time_to_ns',
+]
+
+
+class ContractError(ValueError):
+    """A message does not honour the contract (wrong joint, length, non-finite value, ...)."""
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str  #: relative topic name (absolute only for ROS-wide topics)
+    type: type
+    publisher: str
+    fields: str  #: field meanings and units
+    reliable: bool = True
+    depth: int = 10
+    transient_local: bool = False
+
+    @property
+    def type_name(self) -> str:
+        mod = self.type.__module__.split('.')[0]
+        return f'{mod}/msg/{self.type.__name__}'
+
+    def qos(self) -> Any:
+        """The rclpy ``QoSProfile`` for this topic (publishers and subscribers use the same)."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self.depth,
+            reliability=ReliabilityPolicy.RELIABLE if self.reliable
+            else ReliabilityPolicy.BEST_EFFORT,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL if self.transient_local
+            else DurabilityPolicy.VOLATILE,
+        )
+
+    @property
+    def qos_text(self) -> str:
+        rel = 'reliable' if self.reliable else 'best effort'
+        dur = 'transient local' if self.transient_local else 'volatile'
+        return f'{rel}, keep last {self.depth}, {dur}'
+
+
+#: Named signals of ``controller_state`` (values in ``position[i]``), with units.
+CONTROLLER_SIGNALS: tuple[tuple[str, str], ...] = (
+    ('e1', 'm'),  # x1 - x1d at the sample (measured position)
+    ('x1d', 'm'),  # reference position at the sample
+    ('mL_hat', 'N'),  # observer estimate of the load amplitude
+    ('tau_L_hat', 'N'),  # estimated load force mL_hat sin(d x1)
+    ('x3_star', 'Pa'),  # desired load pressure of the law
+    ('u', 'A'),  # commanded current (same as valve_command)
+)
+
+#: Named signals of ``sim/ground_truth`` (values in ``position[i]``), with units.
+GROUND_TRUTH_SIGNALS: tuple[tuple[str, str], ...] = (
+    ('x1', 'm'),
+    ('x2', 'm/s'),
+    ('x3', 'Pa'),
+    ('mL', 'N'),
+    ('tau_L', 'N'),
+)
+
+JOINT_STATES = Topic(
+    'joint_states', JointState, 'plant (sim or driver)',
+    'name=[joint]; position=[x1 m]; velocity=[x2 m/s]; effort=[A*x3 N, hydraulic force]; '
+    'stamp = sample time',
+)
+VALVE_COMMAND = Topic(
+    'valve_command', JointState, 'controller',
+    'name=[joint]; effort=[u A, servo-valve current]; position, velocity empty; '
+    'stamp = stamp of the joint_states sample it was computed from',
+)
+APPLIED_CURRENT = Topic(
+    'applied_current', JointState, 'plant (sim or driver)',
+    'name=[joint]; effort=[current actually applied over the sample, after limits and '
+    'watchdog, A]; stamp = sample time',
+)
+REFERENCE = Topic(
+    'reference', JointTrajectory, 'reference',
+    'joint_names=[joint]; points[i]: positions=[x1d m], velocities=[x1d\' m/s], '
+    'accelerations=[x1d\'\' m/s^2], effort=[x1d\'\'\' m/s^3, jerk], time_from_start = '
+    'i/rate; header.stamp = time of points[0]; preview of `preview` samples',
+)
+CONTROLLER_STATE = Topic(
+    'controller_state', JointState, 'controller',
+    'name=[' + ', '.join(n for n, _ in CONTROLLER_SIGNALS) + ']; position[i] = value in '
+    + ', '.join(u for _, u in CONTROLLER_SIGNALS) + '; stamp = state sample time',
+)
+GROUND_TRUTH = Topic(
+    'sim/ground_truth', JointState, 'sim only',
+    'name=[' + ', '.join(n for n, _ in GROUND_TRUTH_SIGNALS) + ']; position[i] = noise-free '
+    'value in ' + ', '.join(u for _, u in GROUND_TRUTH_SIGNALS) + '; stamp = sample time',
+)
+ESTOP = Topic(
+    'estop', Bool, 'operator',
+    'data=true latches the valve current to 0 until reset', depth=1, transient_local=True,
+)
+DIAGNOSTICS = Topic(
+    '/diagnostics', DiagnosticArray, 'every node',
+    'diagnostic_msgs status per node: loop rate, deadline misses, latency, faults',
+)
+CLOCK = Topic(
+    '/clock', Clock, 'sim (lockstep mode only)', 'simulated time, one tick per sample',
+    depth=1,
+)
+
+TOPICS: tuple[Topic, ...] = (
+    JOINT_STATES, VALVE_COMMAND, APPLIED_CURRENT, REFERENCE, CONTROLLER_STATE, GROUND_TRUTH,
+    ESTOP, DIAGNOSTICS, CLOCK,
+)
+
+
+def ns_to_time(ns: int) -> Time:
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def time_to_ns(stamp: Time) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def _finite(values: Any, what: str) -> None:
+    for v in values:
+        if not math.isfinite(v):
+            msg = f'{what}: non-finite value {v!r}'
+            raise ContractError(msg)
+
+
+def _index(names: Any, joint: str, what: str) -> int:
+    try:
+        return list(names).index(joint)
+    except ValueError:
+        msg = f'{what}: joint {joint!r} not in {list(names)!r}'
+        raise ContractError(msg) from None
+
+
+def make_state(stamp_ns: int, joint: str, x1: float, x2: float, force: float,
+               msg: JointState | None = None) -> JointState:
+    """``joint_states`` message; ``force = force_from_pressure(A, x3)``."""
+    msg = msg if msg is not None else JointState()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.name = [joint]
+    msg.position = [x1]
+    msg.velocity = [x2]
+    msg.effort = [force]
+    return msg
+
+
+def read_state(msg: JointState, joint: str) -> tuple[int, float, float, float]:
+    """(stamp_ns, x1 m, x2 m/s, force N) of ``joint``, or ``ContractError``."""
+    i = _index(msg.name, joint, JOINT_STATES.name)
+    n = len(msg.name)
+    if len(msg.position) != n or len(msg.velocity) != n or len(msg.effort) != n:
+        e = (f'{JOINT_STATES.name}: {n} names but {len(msg.position)} positions, '
+             f'{len(msg.velocity)} velocities, {len(msg.effort)} efforts')
+        raise ContractError(e)
+    vals = (msg.position[i], msg.velocity[i], msg.effort[i])
+    _finite(vals, JOINT_STATES.name)
+    return (time_to_ns(msg.header.stamp), *vals)
+
+
+def make_command(stamp_ns: int, joint: str, current: float,
+                 msg: JointState | None = None, topic: Topic = VALVE_COMMAND) -> JointState:
+    """``valve_command`` (or ``applied_current``) message with the current in ``effort`` [A]."""
+    msg = msg if msg is not None else JointState()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.name = [joint]
+    msg.position = []
+    msg.velocity = []
+    msg.effort = [current]
+    return msg
+
+
+def read_command(msg: JointState, joint: str,
+                 topic: Topic = VALVE_COMMAND) -> tuple[int, float]:
+    """(stamp_ns, current A) of ``joint``, or ``ContractError``."""
+    i = _index(msg.name, joint, topic.name)
+    if len(msg.effort) != len(msg.name):
+        e = f'{topic.name}: {len(msg.name)} names but {len(msg.effort)} efforts'
+        raise ContractError(e)
+    _finite((msg.effort[i],), topic.name)
+    return (time_to_ns(msg.header.stamp), msg.effort[i])
+
+
+def make_reference(stamp_ns: int, dt_ns: int, joint: str,
+                   samples: list[tuple[float, float, float, float]]) -> JointTrajectory:
+    """``reference`` message: samples[i] = (x1d, x1d', x1d'', x1d''') at stamp + i dt."""
+    msg = JointTrajectory()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.joint_names = [joint]
+    points = []
+    for i, (r0, r1, r2, r3) in enumerate(samples):
+        pt = JointTrajectoryPoint()
+        pt.positions = [r0]
+        pt.velocities = [r1]
+        pt.accelerations = [r2]
+        pt.effort = [r3]
+        off = i * dt_ns
+        pt.time_from_start = Duration(sec=off // 1_000_000_000, nanosec=off % 1_000_000_000)
+        points.append(pt)
+    msg.points = points
+    return msg
+
+
+def read_reference(msg: JointTrajectory,
+                   joint: str) -> list[tuple[int, tuple[float, float, float, float]]]:
+    """[(time_ns, (x1d, x1d', x1d'', x1d'''))] of ``joint``, or ``ContractError``."""
+    j = _index(msg.joint_names, joint, REFERENCE.name)
+    n = len(msg.joint_names)
+    base = time_to_ns(msg.header.stamp)
+    out = []
+    for pt in msg.points:
+        if not (len(pt.positions) == len(pt.velocities) == len(pt.accelerations)
+                == len(pt.effort) == n):
+            e = f'{REFERENCE.name}: a point does not carry {n} position/velocity/accel/jerk'
+            raise ContractError(e)
+        vals = (pt.positions[j], pt.velocities[j], pt.accelerations[j], pt.effort[j])
+        _finite(vals, REFERENCE.name)
+        off = pt.time_from_start.sec * 1_000_000_000 + pt.time_from_start.nanosec
+        out.append((base + off, vals))
+    return out
+
+
+def make_signals(stamp_ns: int, names: tuple[tuple[str, str], ...],
+                 values: list[float], msg: JointState | None = None) -> JointState:
+    """``controller_state`` / ``sim/ground_truth`` message: named values in ``position``."""
+    msg = msg if msg is not None else JointState()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.name = [n for n, _ in names]
+    msg.position = list(values)
+    return msg
+
+
+def read_signals(msg: JointState) -> tuple[int, dict[str, float]]:
+    return (time_to_ns(msg.header.stamp), dict(zip(msg.name, msg.position)))
+
+
+def markdown_table() -> str:
+    rows = ['| topic | type | publisher | fields (SI units) | QoS |', '|---|---|---|---|---|']
+    for t in TOPICS:
+        rows.append(f'| `{t.name}` | `{t.type_name}` | {t.publisher} | {t.fields} | '
+                    f'{t.qos_text} |')
+    return '\n'.join(rows)
+
+
+if __name__ == '__main__':  # pragma: no cover
+    print(markdown_table())
