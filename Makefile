@@ -1,0 +1,85 @@
+# eha_joint — the targets here are exactly what the README and CI run.
+#
+#   make demo    set up .venv, run the demo, write its outputs under runs/demo/
+#   make test    set up .venv (and .venv-colcon for test/test_colcon.py), run every test
+#   make bench   measure the loop against its limits (JSON)
+#
+# `make venv` is idempotent: a stamp file records a finished install and is redone only when
+# setup.py, setup.cfg, package.xml or this Makefile change.  pip's output goes to a log that is
+# printed only when the install fails.
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+# python3.11 if there is one, else python3 (which must then be 3.11).
+PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3 2>/dev/null)
+
+VENV  := .venv
+VPY   := $(VENV)/bin/python
+STAMP := $(VENV)/.eha-installed
+
+COLCON_VENV  := .venv-colcon
+COLCON_STAMP := $(COLCON_VENV)/.eha-installed
+
+# ROS 2 Jazzy from the ros-jazzy-* wheels, pinned exactly (unprefixed ros-* names are newer distros).
+ROS_PINS := ros-jazzy-rclpy==7.1.6 ros-jazzy-rmw-fastrtps-cpp==8.4.3 ros-jazzy-common-interfaces==5.3.6
+# Versions as pip reported installing them with the pins above (never from `pip freeze`).
+PY_PINS := numpy==2.4.6 PyYAML==6.0.4 mcap==1.6.0 rosbags==0.11.9 matplotlib==3.11.2 \
+           pytest==9.2.0 pytest-timeout==2.4.0
+# colcon lives in its own venv so it does not disturb .venv; `setup.py install` needs setuptools < 80.
+COLCON_PINS := colcon-common-extensions==0.3.0 ros-jazzy-ament-package==0.16.4 'setuptools<80'
+
+PIP := -m pip --disable-pip-version-check --no-input install -q
+
+.PHONY: help venv colcon-venv demo test bench
+
+help:
+	@echo 'make demo   - set up .venv and run the demo (outputs in runs/demo/)'
+	@echo 'make test   - set up .venv and .venv-colcon, run every test'
+	@echo 'make bench  - measure the loop against its limits (JSON)'
+	@echo 'make venv   - only create/update .venv'
+
+# $(call check_python,PY): fail unless PY is CPython 3.11.
+check_python = $(1) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || \
+	{ echo "error: $(1) is not Python 3.11 (set PYTHON=/path/to/python3.11, or remove a stale venv)" >&2; exit 1; }
+
+venv: $(STAMP)
+
+$(STAMP): setup.py setup.cfg package.xml Makefile
+	@set -e; \
+	if [ -z "$(PYTHON)" ]; then echo 'error: no python3.11 or python3 on PATH' >&2; exit 1; fi; \
+	if [ ! -x $(VPY) ]; then \
+		$(call check_python,$(PYTHON)); \
+		echo "creating $(VENV) with $(PYTHON)"; \
+		$(PYTHON) -m venv $(VENV); \
+	fi; \
+	$(call check_python,$(VPY)); \
+	echo "installing ROS 2 Jazzy wheels, dependencies and eha_joint (editable) into $(VENV) ..."; \
+	if ! $(VPY) $(PIP) $(ROS_PINS) $(PY_PINS) -e . > $(VENV)/pip.log 2>&1; then \
+		cat $(VENV)/pip.log >&2; echo "error: pip install failed (log: $(VENV)/pip.log)" >&2; exit 1; \
+	fi; \
+	touch $@
+
+# Soft: if colcon cannot be installed, test/test_colcon.py is skipped and says why.
+colcon-venv: $(COLCON_STAMP)
+
+$(COLCON_STAMP): Makefile
+	@if [ -z "$(PYTHON)" ]; then echo 'warning: no python3 on PATH; colcon tests will be skipped' >&2; exit 0; fi; \
+	if [ ! -x $(COLCON_VENV)/bin/python ]; then $(PYTHON) -m venv $(COLCON_VENV) || exit 0; fi; \
+	echo "installing colcon into $(COLCON_VENV) ..."; \
+	if $(COLCON_VENV)/bin/python $(PIP) $(COLCON_PINS) > $(COLCON_VENV)/pip.log 2>&1; then \
+		touch $@; \
+	else \
+		tail -n 20 $(COLCON_VENV)/pip.log >&2; \
+		echo "warning: could not install colcon (log: $(COLCON_VENV)/pip.log); test_colcon will be skipped" >&2; \
+	fi
+
+demo: venv
+	@mkdir -p runs/demo
+	$(VENV)/bin/eha sim --params config/eha.yaml --case 1 --rate 1000 --delay 1 --plot runs/demo/sim.png --json
+
+test: venv colcon-venv
+	$(VPY) -m pytest -q test
+
+bench: venv
+	$(VENV)/bin/eha bench --json
