@@ -13,11 +13,11 @@ eha_sim:
     A: 5.058e-4         # m^2
     k: 0.0              # N/m
     b: 0.0              # N s/m
-    alpha: 3.2569e10    # Pa/m
+    alpha: 3.2569e+10    # Pa/m
     beta: 2.1456        # 1/s
-    gamma: 7.1693e9     # Pa^0.5/(m s)
+    gamma: 7.1693e+9     # Pa^0.5/(m s)
     kv: 1.3333e-2       # m/A  (paper: 1.3333e-5 m/mA)
-    Ps: 1.0e7           # Pa   (not given in the paper; assumed)
+    Ps: 1.0e+7           # Pa   (not given in the paper; assumed)
     d: 62.8319          # rad/m
     mL: 98.0            # N
     load_case: 1
@@ -30,7 +30,7 @@ eha_controller:
     A: 5.058e-4
     k: 0.0
     b: 0.0
-    alpha: 3.2569e10
+    alpha: 3.2569e+10
     beta: 2.1456
     gamma: 7.1693e9
     kv: 1.3333e-2

@@ -33,7 +33,9 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
-from eha_control.model import EHAParams, ETDIntegrator, orifice_root
+import numpy as np
+
+from eha_control.model import EHAParams, ETDIntegrator, expm, linear_matrix, orifice_root
 from eha_control.observer import LoadObserver, ObserverGains
 
 __all__ = [
@@ -157,17 +159,99 @@ def sigma_law(
     return out
 
 
+def zoh_model(p: EHAParams, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation (Phi, Gamma) of x' = L x + [0, 0, 1] q (q = valve flow term)."""
+    big = np.zeros((4, 4))
+    big[0:3, 0:3] = linear_matrix(p) * dt
+    big[2, 3] = dt
+    e = expm(big)
+    return e[0:3, 0:3], e[0:3, 3]
+
+
+def place_discrete(phi: np.ndarray, gam: np.ndarray, poles: list[complex]) -> np.ndarray:
+    """State-feedback gain K (q = -K x) placing eig(Phi - Gamma K) at ``poles`` (Ackermann)."""
+    ctrb = np.column_stack([gam, phi @ gam, phi @ phi @ gam])
+    coeffs = np.real(np.poly(poles))
+    char = sum(c * np.linalg.matrix_power(phi, 3 - i) for i, c in enumerate(coeffs))
+    return np.linalg.solve(ctrb.T, np.array([0.0, 0.0, 1.0])) @ char
+
+
+def discrete_poles(cfg: ControllerConfig) -> list[complex]:
+    """Closed-loop poles of the discrete design: z = e^{-pole_real T} for the rigid body, and
+    either the plant model's own hydraulic pair (``keep_mode``: the feedback leaves the 914 Hz
+    mode where it is) or z = e^{sT} of the pair (pole_wn, pole_zeta)."""
+    dt = cfg.dt
+    rigid = complex(math.exp(-cfg.pole_real * dt), 0.0)
+    if cfg.keep_mode:
+        phi, _ = zoh_model(cfg.model, dt)
+        eig = np.linalg.eigvals(phi)
+        mode = sorted(eig, key=lambda z: -abs(z.imag))[:2]  # the oscillatory pair
+        return [rigid, complex(mode[0]), complex(mode[1])]
+    wn, z = cfg.pole_wn, cfg.pole_zeta
+    if z < 1.0:
+        wd = wn * math.sqrt(1.0 - z * z)
+        pair = [complex(-z * wn, wd), complex(-z * wn, -wd)]
+    else:
+        r = wn * math.sqrt(z * z - 1.0)
+        pair = [complex(-z * wn + r, 0.0), complex(-z * wn - r, 0.0)]
+    return [rigid] + [complex(np.exp(s * dt)) for s in pair]
+
+
+def discrete_law(
+    p: EHAParams,
+    gain: tuple[float, float, float],
+    dt: float,
+    x1: float,
+    x2: float,
+    x3: float,
+    ref: RefSample,
+    mL_hat: float,
+    sign_u: float,
+    out: LawOutput | None = None,
+) -> LawOutput:
+    """Flatness feed-forward + discrete state feedback, then the linearising division of (11).
+
+    Desired state from flatness (eq. 9 with the estimated load):
+    xd = [x1d, x1d', x3d], x3d = (m x1d'' + b x1d' + k x1d + mL_hat sin(d x1d)) / A.
+    Feed-forward valve flow q_d = x3d' + alpha x1d' + beta x3d (the bracket of (11) along the
+    reference), averaged over the hold interval (first-order Taylor to t + T/2); feedback
+    q_fb = -K (x - xd) with K placed on the exact ZOH model;
+    u = q / (gamma kv sqrt(Ps - sgn(u) x3)).
+    """
+    out = out if out is not None else LawOutput()
+    r0, r1, r2, r3 = ref
+    m, a_, k, b = p.m, p.A, p.k, p.b
+    sd, cd = math.sin(p.d * r0), math.cos(p.d * r0)
+    tau_d = mL_hat * sd
+    tau_d1 = mL_hat * cd * p.d * r1
+    x3d = (m * r2 + b * r1 + k * r0 + tau_d) / a_
+    x3d_dot = (m * r3 + b * r2 + k * r1 + tau_d1) / a_
+    q_d = x3d_dot + p.alpha * r1 + p.beta * x3d
+    # d/dt q_d without the x1d'''' term (not carried by the reference; ~1e-8 of q_d here)
+    q_d_dot = p.alpha * r2 + p.beta * x3d_dot
+    e1, e2, e3 = x1 - r0, x2 - r1, x3 - x3d
+    bracket = q_d + 0.5 * dt * q_d_dot - (gain[0] * e1 + gain[1] * e2 + gain[2] * e3)
+    root = orifice_root(p, x3, sign_u)
+    out.u = bracket / (p.valve_gain * root) if root > 0.0 else 0.0
+    out.bracket, out.e1, out.e2, out.e3, out.x3_star = bracket, e1, e2, e3, x3d
+    out.tau_hat = mL_hat * math.sin(p.d * x1)
+    return out
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Validated controller configuration (see ``eha_control.params`` for ranges)."""
 
     model: EHAParams = field(default_factory=EHAParams)
     gains: CascadeGains = field(default_factory=CascadeGains)
-    #: 'cascade' (paper's K1..K3) or 'poles' ((s + pole_real)(s^2 + 2 zeta wn s + wn^2))
+    #: 'cascade' (paper's K1..K3), 'poles' (continuous law with the poles of
+    #: (s + pole_real)(s^2 + 2 zeta wn s + wn^2)) or 'discrete' (the same flatness
+    #: feed-forward, feedback placed on the exact ZOH model at z = e^{sT} of those poles)
     design: str = 'cascade'
     pole_real: float = 0.0
     pole_wn: float = 0.0
     pole_zeta: float = 0.0
+    keep_mode: bool = True  #: discrete design: leave the hydraulic pair at its open-loop poles
     observer: bool = True
     observer_gains: ObserverGains = field(default_factory=ObserverGains)
     mL_init: float = 0.0
@@ -201,6 +285,10 @@ class Controller:
         self.observer = LoadObserver(cfg.model, cfg.observer_gains, cfg.mL_init)
         self._sigma = cfg.sigma
         self._use_sigma = cfg.design == 'poles'
+        self._discrete = cfg.design == 'discrete'
+        if self._discrete:
+            phi, gam = zoh_model(cfg.model, self.dt)
+            self.K = tuple(float(v) for v in place_discrete(phi, gam, discrete_poles(cfg)))
         self._predictor = ETDIntegrator(cfg.model, self.dt) if cfg.delay_comp > 0 else None
         self.out = LawOutput()
         self.reset()
@@ -257,6 +345,9 @@ class Controller:
 
     def _law(self, x1: float, x2: float, x3: float, ref: RefSample, sign_u: float) -> LawOutput:
         p = self.cfg.model
+        if self._discrete:
+            return discrete_law(p, self.K, self.dt, x1, x2, x3, ref, self.mL_hat, sign_u,
+                                self.out)
         if self._use_sigma:
             return sigma_law(p, self._sigma, x1, x2, x3, ref, self.mL_hat, sign_u, self.out)
         return cascade_law(p, self.cfg.gains, x1, x2, x3, ref, self.mL_hat, sign_u, self.out)

@@ -138,21 +138,24 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'position_noise_frac': _nonneg(0.00035, 'position noise sigma / range'),
         'pressure_noise_frac': _nonneg(0.0015, 'pressure noise sigma / range'),
         'velocity_noise_std': _nonneg(0.0, 'velocity noise sigma', 'm/s'),
-        'max_step': _f(2.0e-5, 'largest plant integration step', 's', 0.0, 1.0e-3, lo_open=True),
+        'max_step': _f(1.0e-4, 'largest plant integration step', 's', 0.0, 1.0e-3, lo_open=True),
         'i_max': _pos(0.05, 'valve current limit applied by the plant', 'A'),
     },
     'eha_controller': {
         **_SHARED,
         **_model_specs('controller model:'),
         'design': Spec(str, 'cascade', "'cascade': gains K1, K2, K3 (paper); 'poles': "
-                       '(s + pole_real)(s^2 + 2 pole_zeta pole_wn s + pole_wn^2)', '',
-                       choices=('cascade', 'poles')),
+                       '(s + pole_real)(s^2 + 2 pole_zeta pole_wn s + pole_wn^2) in the continuous law; '
+                       "'discrete': the same poles (z = e^{sT}) on the exact ZOH model", '',
+                       choices=('cascade', 'poles', 'discrete')),
         'K1': _pos(200.0, 'position gain K1 (cascade design)', '1/s'),
         'K2': _pos(3000.0, 'velocity gain K2 (cascade design)', '1/s'),
         'K3': _pos(10000.0, 'pressure gain K3 (cascade design)', '1/s'),
         'pole_real': _pos(50.0, 'real closed-loop pole (poles design)', 'rad/s'),
         'pole_wn': _pos(100.0, 'natural frequency of the pole pair (poles design)', 'rad/s'),
         'pole_zeta': _pos(0.7, 'damping of the pole pair (poles design)'),
+        'keep_mode': Spec(bool, True, "discrete design: keep the hydraulic mode's open-loop "
+                          'poles (pole_wn, pole_zeta unused); false: place them too'),
         'observer': Spec(bool, True, 'estimate mL with the load-torque observer eq. (18)'),
         'Ka': _pos(30000.0, 'observer gain Ka'),
         'mu': Spec(int, 1, 'observer exponent mu (positive odd integer)', '', 1, 15, odd=True),
@@ -164,6 +167,17 @@ SCHEMA: dict[str, dict[str, Spec]] = {
                            '', 0, 10),
         'lead_s': _nonneg(0.0, 'extra reference lead beyond the compensated delay', 's', 0.1),
         'i_max': _pos(0.05, 'controller current limit', 'A'),
+        # --- baselines (eha_control.baselines, issue 7) ---
+        'controller': Spec(str, 'flatness_observer', "position controller: 'flatness_observer' "
+                           "(paper: cascade + load observer), 'flatness' (observer off), 'dob' "
+                           "(cascade + Q-filter disturbance observer), 'pid' (PID + pressure "
+                           'feedback, velocity/acceleration feed-forward)', '',
+                           choices=('flatness_observer', 'flatness', 'dob', 'pid')),
+        'dob_bandwidth': _pos(300.0, 'dob: Q-filter bandwidth of the disturbance observer',
+                              'rad/s'),
+        'pid_bandwidth': _pos(100.0, 'pid: double real closed-loop pole of the position loop',
+                              'rad/s'),
+        'pid_zeta': _pos(0.7, 'pid: damping placed on the hydraulic mode (pressure feedback)'),
     },
     'eha_reference': {
         **_SHARED,
@@ -344,6 +358,7 @@ def controller_config(values: dict[str, Any]) -> ControllerConfig:
         pole_real=values['pole_real'],
         pole_wn=values['pole_wn'],
         pole_zeta=values['pole_zeta'],
+        keep_mode=values['keep_mode'],
         observer=values['observer'],
         observer_gains=ObserverGains(values['Ka'], values['mu']),
         mL_init=values['mL_init'],

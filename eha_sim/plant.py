@@ -77,7 +77,7 @@ class PlantConfig:
     load: LoadProfile = field(default_factory=LoadProfile)
     noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
     rate_hz: float = 1000.0  #: sample rate [Hz]
-    max_step: float = 2.0e-5  #: largest integration step [s]
+    max_step: float = 1.0e-4  #: largest integration step [s]
     i_max: float = 0.05  #: valve current limit [A]
     x0: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
