@@ -1,0 +1,563 @@
+"""rosbag2 / MCAP bags of this contract: crash-tolerant writing, lenient reading, repair.
+
+Pure Python (rosbags + the standard library, no rclpy), so ``eha bag`` and ``eha report``
+work on a machine without ROS.
+
+* ``BagWriter`` — rosbags' rosbag2 ``Writer`` (version 9, MCAP storage plugin) whose MCAP
+  storage closes a chunk every ``chunk_bytes`` (rosbags' own limit is a fixed 1 MiB) or on
+  ``flush()``, and hands each finished chunk and its message index to the kernel at once.
+  A process killed with SIGKILL therefore loses at most the chunk it was filling.
+* ``scan_mcap`` — reads an MCAP file record by record without its summary and stops at the
+  first incomplete record: what a SIGKILL'd recorder left behind is readable up to there.
+* ``repair`` — ``eha bag repair DIR``: rewrites the complete chunks of a bag whose recorder
+  died into a fresh, fully indexed MCAP file with its summary and a new ``metadata.yaml``.
+* ``open_messages`` — every message of a bag folder (or .mcap file) as ``(topic, msgtype,
+  log_time_ns, raw_cdr)``: through rosbags' ``AnyReader`` when the bag is intact, by scanning
+  when it is not (the report uses it, so a half-written bag never makes it crash).
+
+Command line: ``eha bag repair DIR [--keep-original]``, ``eha bag info DIR [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import struct
+import sys
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    'BagError',
+    'BagInfo',
+    'BagWriter',
+    'McapScan',
+    'bag_info',
+    'contract_qos',
+    'find_mcap',
+    'main',
+    'open_messages',
+    'repair',
+    'scan_mcap',
+]
+
+MAGIC = b'\x89MCAP0\r\n'
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
+_OP_DATA_END = 0x0F
+DEFAULT_CHUNK_BYTES = 64 * 1024
+
+
+class BagError(RuntimeError):
+    """A bag cannot be written, read or repaired (the message says which file and why)."""
+
+
+# ----------------------------------------------------------------------------------- writing
+
+
+def _chunked_storage(chunk_bytes: int) -> type:
+    """rosbags' ``McapWriter`` with a smaller chunk limit and a flush after every chunk."""
+    from rosbags.rosbag2.storage_mcap import McapWriter
+
+    class ChunkedMcapWriter(McapWriter):  # type: ignore[misc]
+        def write(self, connection: Any, timestamp: int, data: bytes | memoryview) -> None:
+            super().write(connection, timestamp, data)
+            if self.chunk.bio.tell() >= chunk_bytes:
+                self.close_chunk()
+
+        def close_chunk(self) -> None:
+            super().close_chunk()
+            self.bio.flush()  # chunk + message index reach the kernel: SIGKILL-safe
+
+        def flush(self) -> bool:
+            """Close the pending chunk if it holds any message; True if one was written."""
+            if self.chunk.msgs:
+                self.close_chunk()
+                return True
+            return False
+
+    return ChunkedMcapWriter
+
+
+def contract_qos(reliable: bool, depth: int, transient_local: bool) -> Any:
+    """A rosbags ``Qos`` (the offered profile stored per topic in the bag)."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    zero = QosTime(0, 0)
+    return Qos(
+        QosHistory.KEEP_LAST, depth,
+        QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+        QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+        zero, zero, QosLiveliness.AUTOMATIC, zero, False,
+    )
+
+
+class BagWriter:
+    """A rosbag2 bag folder in MCAP storage (``metadata.yaml`` + ``<name>.mcap``).
+
+    ``add_topic`` once per topic (the ros2msg schema comes from rosbags' Jazzy typestore,
+    so Foxglove and ``ros2 bag`` can decode it), then ``write`` serialized CDR, ``flush``
+    periodically, ``close`` at the end (writes the summary and ``metadata.yaml``).
+    """
+
+    def __init__(self, path: str | Path, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+                 custom_data: dict[str, str] | None = None) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        if chunk_bytes < 64:
+            msg = f'chunk_bytes must be >= 64, got {chunk_bytes}'
+            raise BagError(msg)
+        storage = _chunked_storage(chunk_bytes)
+
+        class _Writer(Writer):  # type: ignore[misc]
+            STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: storage}
+
+        self.path = Path(path)
+        try:
+            self._writer = _Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        except Exception as err:  # rosbags WriterError: exists already
+            raise BagError(str(err)) from None
+        for key, value in (custom_data or {}).items():
+            self._writer.set_custom_data(key, value)
+        self._typestore = _typestore()
+        self._writer.open()
+        self.counts: dict[str, int] = {}
+        self.closed = False
+
+    @property
+    def mcap_path(self) -> Path:
+        return self.path / f'{self.path.name}.mcap'
+
+    def add_topic(self, topic: str, msgtype: str, qos: Sequence[Any] = (), *,
+                  msgdef: str | None = None, rihs01: str | None = None) -> Any:
+        """Register ``topic``; returns the connection to pass to ``write``."""
+        if msgdef is None or rihs01 is None:
+            _ensure_type(self._typestore, msgtype)
+            conn = self._writer.add_connection(topic, msgtype, typestore=self._typestore,
+                                               offered_qos_profiles=list(qos))
+        else:
+            conn = self._writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01,
+                                               offered_qos_profiles=list(qos))
+        self.counts.setdefault(topic, 0)
+        return conn
+
+    def write(self, connection: Any, timestamp_ns: int, data: bytes | memoryview) -> None:
+        self._writer.write(connection, timestamp_ns, data)
+        self.counts[connection.topic] += 1
+
+    def flush(self) -> bool:
+        """Close the chunk being filled (if any) and push it to the OS."""
+        storage = self._writer.storage
+        return bool(storage is not None and storage.flush())
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._writer.close()
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+_TYPESTORE: Any = None
+
+
+def _typestore() -> Any:
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def _ensure_type(store: Any, msgtype: str) -> None:
+    """Register ``msgtype`` from its installed .msg file if the typestore lacks it."""
+    if msgtype in store.fielddefs:
+        return
+    import os
+
+    from rosbags.typesys import get_types_from_msg
+
+    pkg, _, name = msgtype.split('/')
+    for prefix in os.environ.get('AMENT_PREFIX_PATH', sys.prefix).split(os.pathsep):
+        f = Path(prefix) / 'share' / pkg / 'msg' / f'{name}.msg'
+        if f.is_file():
+            store.register(get_types_from_msg(f.read_text(), msgtype))
+            return
+    msg = f'message type {msgtype} is unknown to the rosbags Jazzy typestore and not installed'
+    raise BagError(msg)
+
+
+# ----------------------------------------------------------------------------- lenient read
+
+
+@dataclass
+class McapScan:
+    """What a record-by-record pass over an MCAP file found."""
+
+    schemas: dict[int, tuple[str, str, str]] = field(default_factory=dict)  #: name, enc, data
+    channels: dict[int, tuple[int, str, str, dict[str, str]]] = field(default_factory=dict)
+    messages: int = 0
+    chunks: int = 0
+    valid_end: int = 0  #: offset just past the last complete record
+    size: int = 0  #: file size
+    complete: bool = False  #: DataEnd / Footer reached (the file was closed)
+    error: str | None = None  #: why the pass stopped early
+
+
+def _str(buf: memoryview, pos: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from('<I', buf, pos)
+    return bytes(buf[pos + 4:pos + 4 + n]).decode(), pos + 4 + n
+
+
+def _map(buf: memoryview, pos: int) -> tuple[dict[str, str], int]:
+    (n,) = struct.unpack_from('<I', buf, pos)
+    end, pos, out = pos + 4 + n, pos + 4, {}
+    while pos < end:
+        k, pos = _str(buf, pos)
+        v, pos = _str(buf, pos)
+        out[k] = v
+    return out, end
+
+
+def _decompress(kind: str, data: bytes, size: int) -> bytes:
+    if kind == '':
+        return data
+    if kind == 'zstd':
+        if sys.version_info >= (3, 14):
+            from compression import zstd
+        else:
+            from backports import zstd
+        return bytes(zstd.decompress(data))
+    if kind == 'lz4':
+        import lz4.frame  # type: ignore[import-untyped]
+
+        return bytes(lz4.frame.decompress(data))
+    msg = f'unsupported chunk compression {kind!r}'
+    raise BagError(msg)
+
+
+def _records(buf: memoryview, pos: int, end: int) -> Iterator[tuple[int, int, int, int]]:
+    """(opcode, body_start, body_end, record_end) of the complete records in buf[pos:end]."""
+    while pos + 9 <= end:
+        op = buf[pos]
+        (n,) = struct.unpack_from('<Q', buf, pos + 1)
+        body = pos + 9
+        if body + n > end:
+            return
+        yield op, body, body + n, body + n
+        pos = body + n
+
+
+def scan_mcap(path: str | Path,
+              on_message: Any = None) -> McapScan:
+    """Pass over ``path`` record by record; ``on_message(channel_id, log_time, data)``.
+
+    Never raises for damaged content: it stops at the first incomplete or inconsistent
+    record and says so in ``error``; messages before that point are all delivered.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    buf = memoryview(data)
+    out = McapScan(size=len(data))
+    if len(data) < len(MAGIC) or bytes(buf[:8]) != MAGIC:
+        out.error = f'{path}: not an MCAP file (bad magic)'
+        return out
+    out.valid_end = pos = 8
+
+    def inner(op: int, b: memoryview, s: int, e: int) -> None:
+        if op == _OP_SCHEMA:
+            (sid,) = struct.unpack_from('<H', b, s)
+            name, p = _str(b, s + 2)
+            enc, p = _str(b, p)
+            (n,) = struct.unpack_from('<I', b, p)
+            out.schemas[sid] = (name, enc, bytes(b[p + 4:p + 4 + n]).decode())
+        elif op == _OP_CHANNEL:
+            cid, sid = struct.unpack_from('<HH', b, s)
+            topic, p = _str(b, s + 4)
+            enc, p = _str(b, p)
+            meta, p = _map(b, p)
+            out.channels[cid] = (sid, topic, enc, meta)
+        elif op == _OP_MESSAGE:
+            cid, _seq, log_time, _pub = struct.unpack_from('<HIQQ', b, s)
+            out.messages += 1
+            if on_message is not None:
+                on_message(cid, log_time, bytes(b[s + 22:e]))
+
+    try:
+        for op, s, e, rend in _records(buf, pos, len(data)):
+            if op in (_OP_DATA_END, _OP_FOOTER):
+                out.complete = True
+                out.valid_end = rend
+                break
+            if op == _OP_CHUNK:
+                _st, _et, usize, _crc = struct.unpack_from('<QQQI', buf, s)
+                comp, p = _str(buf, s + 28)
+                (n,) = struct.unpack_from('<Q', buf, p)
+                if p + 8 + n > e:
+                    out.error = f'{path}: chunk at offset {s - 9} is inconsistent'
+                    break
+                raw = memoryview(_decompress(comp, bytes(buf[p + 8:p + 8 + n]), usize))
+                if len(raw) != usize:
+                    out.error = f'{path}: chunk at offset {s - 9} has the wrong size'
+                    break
+                pending: list[tuple[int, int, int]] = []
+                for iop, i_s, i_e, _ in _records(raw, 0, len(raw)):
+                    pending.append((iop, i_s, i_e))
+                for iop, i_s, i_e in pending:
+                    inner(iop, raw, i_s, i_e)
+                out.chunks += 1
+            elif op in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE):
+                inner(op, buf, s, e)
+            out.valid_end = rend
+    except (struct.error, UnicodeDecodeError, BagError) as err:
+        out.error = f'{path}: damaged record after offset {out.valid_end}: {err}'
+    if not out.complete and out.error is None:
+        lost = out.size - out.valid_end
+        out.error = (f'{path}: not closed (no summary); {lost} bytes after the last complete '
+                     'record')
+    return out
+
+
+def find_mcap(path: str | Path) -> Path:
+    """The .mcap file of a bag folder (from metadata.yaml if present), or ``path`` itself."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        msg = f'{path}: no such bag folder or file'
+        raise BagError(msg)
+    meta = path / 'metadata.yaml'
+    if meta.is_file():
+        try:
+            import yaml
+
+            info = yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
+            for rel in info.get('relative_file_paths') or []:
+                f = path / rel
+                if f.suffix == '.mcap' and f.is_file():
+                    return f
+        except Exception:  # noqa: BLE001 - a broken metadata.yaml: fall back to globbing
+            pass
+    files = sorted(path.glob('*.mcap'))
+    if not files:
+        msg = f'{path}: no .mcap file in the bag folder'
+        raise BagError(msg)
+    return files[0]
+
+
+def _intact(path: Path) -> bool:
+    """True if ``path`` is a bag folder rosbags can open (metadata.yaml + summary)."""
+    if not (path.is_dir() and (path / 'metadata.yaml').is_file()):
+        return False
+    try:
+        from rosbags.highlevel import AnyReader
+
+        with AnyReader([path]):
+            return True
+    except Exception:  # noqa: BLE001 - any reader failure means "read it leniently"
+        return False
+
+
+def open_messages(path: str | Path,
+                  topics: Sequence[str] | None = None
+                  ) -> tuple[Iterator[tuple[str, str, int, bytes]], dict[str, Any]]:
+    """Messages of a bag as ``(topic, msgtype, log_time_ns, raw_cdr)`` plus how it was read.
+
+    The info dict has ``reader`` ('rosbags AnyReader' or 'mcap scan'), ``intact`` and, for a
+    damaged bag, ``warning``.  ``topics`` filters (None = all).
+    """
+    path = Path(path)
+    want = None if topics is None else set(topics)
+    if _intact(path):
+        from rosbags.highlevel import AnyReader
+
+        def gen() -> Iterator[tuple[str, str, int, bytes]]:
+            with AnyReader([path]) as reader:
+                conns = [c for c in reader.connections if want is None or c.topic in want]
+                for conn, t, raw in reader.messages(connections=conns):
+                    yield conn.topic, conn.msgtype, t, bytes(raw)
+
+        return gen(), {'reader': 'rosbags AnyReader', 'intact': True}
+    mcap = find_mcap(path)
+    got: list[tuple[int, int, bytes]] = []
+    scan = scan_mcap(mcap, lambda c, t, d: got.append((c, t, d)))
+    info: dict[str, Any] = {'reader': 'mcap scan', 'intact': False,
+                            'warning': scan.error or 'metadata.yaml missing',
+                            'bytes_after_last_complete_record': scan.size - scan.valid_end}
+
+    def gen2() -> Iterator[tuple[str, str, int, bytes]]:
+        for cid, t, d in sorted(got, key=lambda m: m[1]):
+            ch = scan.channels.get(cid)
+            if ch is None:
+                continue
+            schema = scan.schemas.get(ch[0])
+            msgtype = schema[0] if schema else ''
+            if want is None or ch[1] in want:
+                yield ch[1], msgtype, t, d
+
+    return gen2(), info
+
+
+# ------------------------------------------------------------------------------------ repair
+
+
+@dataclass
+class BagInfo:
+    path: str
+    intact: bool
+    messages: int
+    topics: dict[str, dict[str, Any]]  #: topic -> {type, count}
+    start_ns: int | None
+    end_ns: int | None
+    note: str = ''
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def bag_info(path: str | Path) -> BagInfo:
+    path = Path(path)
+    counts: dict[str, dict[str, Any]] = {}
+    lo = hi = None
+    it, how = open_messages(path)
+    n = 0
+    for topic, msgtype, t, _ in it:
+        n += 1
+        c = counts.setdefault(topic, {'type': msgtype, 'count': 0})
+        c['count'] += 1
+        lo = t if lo is None or t < lo else lo
+        hi = t if hi is None or t > hi else hi
+    return BagInfo(str(path), bool(how['intact']), n, counts, lo, hi, how.get('warning', ''))
+
+
+def repair(path: str | Path, *, keep_original: bool = False) -> dict[str, Any]:
+    """Rebuild an MCAP bag folder whose recorder died (no summary, no metadata.yaml).
+
+    Every message of every complete chunk is rewritten, in order, into a new indexed MCAP
+    file with its summary, and ``metadata.yaml`` is (re)written.  The incomplete tail (at
+    most the chunk that was being filled) is dropped.  Returns what was done.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        msg = f'{path}: not a bag folder'
+        raise BagError(msg)
+    mcap = find_mcap(path)
+    if _intact(path):
+        return {'path': str(path), 'repaired': False, 'note': 'bag is intact; nothing to do'}
+    got: list[tuple[int, int, bytes]] = []
+    scan = scan_mcap(mcap, lambda c, t, d: got.append((c, t, d)))
+    if not scan.channels and scan.messages == 0 and scan.valid_end <= 8 and scan.size > 8:
+        msg = f'{mcap}: nothing recoverable ({scan.error})'
+        raise BagError(msg)
+    from rosbags.rosbag2.metadata import parse_qos
+
+    custom: dict[str, str] = {}
+    old_meta = path / 'metadata.yaml'
+    if old_meta.is_file():
+        try:
+            import yaml
+
+            info = yaml.safe_load(old_meta.read_text())['rosbag2_bagfile_information']
+            custom = dict(info.get('custom_data') or {})
+        except Exception:  # noqa: BLE001 - unreadable old metadata: rebuild without it
+            custom = {}
+    custom['eha.repaired'] = (f'{scan.messages} messages from {scan.chunks} complete chunks; '
+                              f'{scan.size - scan.valid_end} trailing bytes dropped')
+    tmp_root = Path(tempfile.mkdtemp(prefix='.repair-', dir=path.parent))
+    try:
+        new = tmp_root / path.name
+        conns: dict[int, Any] = {}
+        with BagWriter(new, chunk_bytes=1 << 20, custom_data=custom) as w:
+            for cid, (sid, topic, _enc, meta) in sorted(scan.channels.items()):
+                schema = scan.schemas.get(sid)
+                if schema is None:
+                    continue
+                qos = parse_qos(meta.get('offered_qos_profiles', '')) if meta.get(
+                    'offered_qos_profiles') else []
+                conns[cid] = w.add_topic(topic, schema[0], qos)
+            for cid, t, d in sorted(got, key=lambda m: m[1]):
+                if cid in conns:
+                    w.write(conns[cid], t, d)
+        dropped = scan.size - scan.valid_end
+        if keep_original:
+            mcap.replace(mcap.with_name(mcap.name + '.orig'))
+        else:
+            mcap.unlink()
+        new_mcap = new / f'{path.name}.mcap'
+        new_mcap.replace(path / f'{path.name}.mcap')
+        (new / 'metadata.yaml').replace(path / 'metadata.yaml')
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+    return {
+        'path': str(path),
+        'repaired': True,
+        'messages': len([1 for c, _, _ in got if c in conns]),
+        'chunks': scan.chunks,
+        'topics': {scan.channels[c][1]: sum(1 for m in got if m[0] == c) for c in conns},
+        'bytes_dropped': dropped,
+        'original_bytes': scan.size,
+        'note': scan.error or '',
+    }
+
+
+# -------------------------------------------------------------------------------------- CLI
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog='eha bag', description=__doc__.split('\n')[0])
+    sub = p.add_subparsers(dest='cmd', required=True)
+    r = sub.add_parser('repair', help='rebuild summary, index and metadata.yaml after a crash')
+    r.add_argument('bag', help='bag folder')
+    r.add_argument('--keep-original', action='store_true',
+                   help='keep the damaged file as <name>.mcap.orig')
+    i = sub.add_parser('info', help='topics, counts and time range (works on damaged bags)')
+    i.add_argument('bag', help='bag folder or .mcap file')
+    i.add_argument('--json', action='store_true')
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as e:
+        return int(e.code or 0)
+    try:
+        if args.cmd == 'repair':
+            res = repair(args.bag, keep_original=args.keep_original)
+            if res['repaired']:
+                print(f"repaired {res['path']}: {res['messages']} messages in "
+                      f"{res['chunks']} complete chunks kept, {res['bytes_dropped']} "
+                      f"trailing bytes dropped")
+                for topic, n in sorted(res['topics'].items()):
+                    print(f'  {topic}: {n}')
+            else:
+                print(f"{res['path']}: {res['note']}")
+            return 0
+        info = bag_info(args.bag)
+        if args.json:
+            print(json.dumps(info.as_dict(), indent=2))
+        else:
+            dur = ((info.end_ns - info.start_ns) / 1e9) if info.start_ns is not None else 0.0
+            state = 'intact' if info.intact else f'NOT intact ({info.note})'
+            print(f'{info.path}: {state}; {info.messages} messages over {dur:.3f} s')
+            for topic, c in sorted(info.topics.items()):
+                print(f"  {topic:<28} {c['type']:<36} {c['count']}")
+        return 0
+    except BagError as err:
+        print(f'eha bag: {err}', file=sys.stderr)
+        return 1
+
+
+if __name__ == '__main__':  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""``eha_recorder`` — records every contract topic to a rosbag2 bag folder in MCAP storage.
+
+Raw (serialized) subscriptions on every topic of ``eha_msgs_py.contract.TOPICS`` (which
+includes ``/diagnostics`` and ``/clock``) with the contract's QoS, written as received into
+an MCAP file through rosbags (ros2msg schemas embedded, so Foxglove and ``ros2 bag`` can
+open it).  A topic appears in the bag from its first message.  The log time of a message
+is its receive time on the recorder's clock (system time unless ``use_sim_time``).
+
+Crash safety: SIGINT / SIGTERM close the bag (summary + ``metadata.yaml``).  After SIGKILL
+``eha bag repair DIR`` rebuilds it; at most the chunk being filled is lost — a chunk is
+closed every ``chunk_bytes`` or every ``flush_period_s``, whichever comes first.
+
+Parameters (all read-only: they apply at start-up):
+
+* ``output_dir`` — bag folder to create (must not exist); '' = ``bags/eha_<UTC time>``.
+* ``chunk_bytes`` — MCAP chunk size limit [bytes].
+* ``flush_period_s`` — longest time a received message waits before reaching the file [s].
+* ``queue_depth`` — subscription queue depth (>= the contract's, so a stall of the recorder
+  of ``queue_depth`` samples loses nothing; reliability/durability are the contract's).
+* ``topics`` — contract topic names to record; empty = all of them.
+* ``params_file`` — the run's params YAML, stored in the bag's ``custom_data``
+  (``eha.params_yaml``) so ``eha report`` knows the limits the run used.
+* ``stop_after_s`` — stop and close after this long (0 = until SIGINT/SIGTERM) [s].
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from eha_control.bag import BagError, BagWriter, contract_qos
+from eha_msgs_py.contract import TOPICS, Topic
+
+__all__ = ['RecorderNode', 'default_bag_dir', 'main']
+
+
+def default_bag_dir(root: str | Path = 'bags') -> Path:
+    """A fresh folder name ``<root>/eha_<UTC yyyymmdd_HHMMSS>`` (suffixed if it exists)."""
+    stamp = datetime.now(timezone.utc).strftime('%Y%m%d_%H%M%S')
+    base = Path(root) / f'eha_{stamp}'
+    path, i = base, 1
+    while path.exists():
+        path = base.with_name(f'{base.name}_{i}')
+        i += 1
+    return path
+
+
+class RecorderNode(Node):
+    """Raw subscriptions -> ``BagWriter``; everything happens in the executor's thread."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('eha_recorder', **kwargs)
+        ro = {'read_only': True}
+        self.declare_parameter('output_dir', '', ParameterDescriptor(
+            description="bag folder to create (must not exist); '' = bags/eha_<UTC time>",
+            **ro))
+        self.declare_parameter('chunk_bytes', 65536, ParameterDescriptor(
+            description='MCAP chunk size limit [bytes]; bounds what SIGKILL can lose',
+            integer_range=[IntegerRange(from_value=1024, to_value=16 * 1024 * 1024, step=1)],
+            **ro))
+        self.declare_parameter('flush_period_s', 0.2, ParameterDescriptor(
+            description='a received message reaches the file within this time [s]',
+            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=10.0)], **ro))
+        self.declare_parameter('queue_depth', 1000, ParameterDescriptor(
+            description='subscription queue depth (>= the contract depth of each topic)',
+            integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)], **ro))
+        self.declare_parameter('topics', [''], ParameterDescriptor(
+            description='contract topic names to record; empty = all', **ro))
+        self.declare_parameter('params_file', '', ParameterDescriptor(
+            description="the run's params YAML, stored in the bag's custom_data", **ro))
+        self.declare_parameter('stop_after_s', 0.0, ParameterDescriptor(
+            description='stop and close after this long; 0 = until SIGINT/SIGTERM [s]',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0e6)], **ro))
+
+        p = {n: self.get_parameter(n).value for n in (
+            'output_dir', 'chunk_bytes', 'flush_period_s', 'queue_depth', 'topics',
+            'params_file', 'stop_after_s')}
+        self.stop_after_s = float(p['stop_after_s'])
+        wanted = [t for t in (p['topics'] or []) if t]
+        known = {t.name: t for t in TOPICS}
+        unknown = [t for t in wanted if t not in known]
+        if unknown:
+            msg = (f'parameter eha_recorder.topics: unknown topic(s) {unknown}; contract '
+                   f'topics are {sorted(known)}')
+            raise ValueError(msg)
+        self.topics: list[Topic] = [known[n] for n in wanted] if wanted else list(TOPICS)
+        out = Path(p['output_dir']) if p['output_dir'] else default_bag_dir()
+        custom = {'eha.recorder': f"chunk_bytes={p['chunk_bytes']} "
+                  f"flush_period_s={p['flush_period_s']} queue_depth={p['queue_depth']}",
+                  'eha.node_namespace': self.get_namespace()}
+        if p['params_file']:
+            try:
+                custom['eha.params_yaml'] = Path(p['params_file']).read_text()
+                custom['eha.params_file'] = str(p['params_file'])
+            except OSError as err:
+                msg = f"parameter eha_recorder.params_file: cannot read {p['params_file']}: {err}"
+                raise ValueError(msg) from None
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.bag = BagWriter(out, chunk_bytes=int(p['chunk_bytes']), custom_data=custom)
+        self.bag_path = out
+        sim = bool(self.get_parameter('use_sim_time').value)
+        clock = self.get_clock()
+        self._now = (lambda: clock.now().nanoseconds) if sim else time.time_ns
+        self._subs = []
+        depth = int(p['queue_depth'])
+        for topic in self.topics:
+            qos = topic.qos()
+            qos.depth = max(qos.depth, depth)
+            sub = self.create_subscription(topic.type, topic.name, self._callback(topic), qos,
+                                           raw=True)
+            self._subs.append(sub)
+        self._flush_timer = self.create_timer(float(p['flush_period_s']), self.bag.flush)
+        self.started = time.monotonic()
+        self.get_logger().info(
+            f'recording {len(self.topics)} topics to {out} (chunk {p["chunk_bytes"]} B, '
+            f'flush every {p["flush_period_s"]} s)')
+
+    def _callback(self, topic: Topic) -> Any:
+        bag, now = self.bag, self._now
+        qos = [contract_qos(topic.reliable, topic.depth, topic.transient_local)]
+        name = self.resolve_topic_name(topic.name)
+        conn = None
+
+        def cb(data: bytes) -> None:
+            nonlocal conn
+            t = now()
+            if conn is None:
+                conn = bag.add_topic(name, topic.type_name, qos)
+            bag.write(conn, t, data)
+
+        return cb
+
+    def done(self) -> bool:
+        return self.stop_after_s > 0.0 and time.monotonic() - self.started >= self.stop_after_s
+
+    def close(self) -> None:
+        """Stop recording and write the summary and metadata.yaml (idempotent)."""
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        if not self.bag.closed:
+            self.bag.close()
+            total = sum(self.bag.counts.values())
+            per = ', '.join(f'{k} {v}' for k, v in sorted(self.bag.counts.items()))
+            self.get_logger().info(f'closed {self.bag_path}: {total} messages ({per})')
+
+
+def main(args: list[str] | None = None) -> None:
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    # Our own SIGINT/SIGTERM handlers only set a flag: the bag is never closed from inside a
+    # callback, and both signals end with the same clean close (summary + metadata.yaml).
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop: list[int] = []
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.append(signum)
+
+    prev = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    code = 0
+    try:
+        try:
+            node = RecorderNode()
+        except (ValueError, BagError) as err:
+            rclpy.logging.get_logger('eha_recorder').fatal(str(err))
+            code = 2
+            return
+        executor = EventsExecutor()
+        executor.add_node(node)
+        # EventsExecutor.spin() without a timeout never fires timers: loop on spin_once.
+        while not stop and rclpy.ok() and not node.done():
+            executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in prev.items():
+            signal.signal(s, h)
+        if code:
+            sys.exit(code)
+
+
+if __name__ == '__main__':  # pragma: no cover
+    main()
