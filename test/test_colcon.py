@@ -7,6 +7,7 @@ skipped and the skip says why; ``EHA_COLCON=/path/to/colcon`` uses another colco
 The package sources are copied into a temporary workspace so the build never writes into the
 working tree.  Two builds: a plain one (``setup.py install``, the ``[install]`` section of
 ``setup.cfg``) and ``--symlink-install`` (``setup.py develop``, the ``[develop]`` section).
+The last test checks the other way in: ``pip install -e .`` puts the scripts in the venv's bin/.
 """
 
 from __future__ import annotations
@@ -174,3 +175,20 @@ def test_symlink_install_puts_executables_in_lib(colcon: Path, tmp_path: Path) -
     """``colcon build --symlink-install`` (setup.py develop) honours setup.cfg's [develop]."""
     prefix = _build(colcon, tmp_path, '--symlink-install')
     _assert_ros2_run_layout(prefix, EXES)
+
+
+def test_pip_install_puts_executables_in_the_venv_bin() -> None:
+    """The other way in: ``pip install -e .`` (``make venv``) ignores setup.cfg's lib/ dirs."""
+    import importlib.metadata
+    import sysconfig
+
+    try:
+        dist = importlib.metadata.distribution(PKG)
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip(f'{PKG} is not pip-installed in {sys.prefix} (run `make venv`)')
+    scripts = {ep.name for ep in dist.entry_points if ep.group == 'console_scripts'}
+    assert set(EXES) <= scripts
+    bin_dir = Path(sysconfig.get_path('scripts'))
+    for name in EXES:
+        assert (bin_dir / name).is_file(), f'{bin_dir / name} missing'
+    assert not (Path(sys.prefix) / 'lib' / PKG).exists()
