@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from eha_control.controller import Controller
+from eha_control.baselines import make_controller
 from eha_control.metrics import Metrics, compute_metrics
 from eha_control.params import controller_config, plant_config, reference_from
 from eha_msgs_py.units import force_from_pressure, pressure_from_force
@@ -57,7 +57,7 @@ def simulate(
         raise ValueError(msg)
     reference = reference_from(params['eha_reference'])
     plant = Plant(pc)
-    ctrl = Controller(cc)
+    ctrl = make_controller(params['eha_controller'])
     n = int(round(duration * pc.rate_hz)) + 1
     dt = plant.dt
     a_plant, a_model = pc.params.A, cc.model.A
