@@ -32,13 +32,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--wait', type=float, default=20.0, help='max wait for subscribers [s]')
     ap.add_argument('--linger', type=float, default=0.5)
     ap.add_argument('--forever', action='store_true', help='publish until signalled')
-    args = ap.parse_args(argv)
+    from rclpy.utilities import remove_ros_args
+
+    full = sys.argv if argv is None else ['rate_publisher', *argv]
+    args = ap.parse_args(remove_ros_args(full)[1:])
     known = {t.name: t for t in c.TOPICS}
     topics = [known[n] for n in args.topics.split(',') if n]
     stop: list[int] = []
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda signum, frame: stop.append(signum))
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('rate_publisher')
     pubs = [(t, node.create_publisher(t.type, t.name, t.qos())) for t in topics]
     counts = {node.resolve_topic_name(t.name): 0 for t in topics}

@@ -1,0 +1,133 @@
+"""eha_recorder as a real process, fed by a real 1 kHz publisher process through DDS."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip('rclpy')
+pytest.importorskip('rosbags')
+
+from recording_helpers import (  # noqa: E402
+    DOMAINS,
+    Procs,
+    bag_counts,
+    namespace,
+    read_json_line,
+    ros_env,
+    start_publisher,
+    start_recorder,
+)
+
+TOPICS4 = 'joint_states,valve_command,applied_current,controller_state'
+
+
+@pytest.fixture
+def procs():
+    p = Procs()
+    yield p
+    p.close()
+
+
+def test_every_message_at_1khz_on_four_topics_is_in_the_bag(tmp_path: Path, procs: Procs):
+    env, ns, bag = ros_env(DOMAINS[0]), namespace(), tmp_path / 'bag'
+    rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log')
+    pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',
+                          '--duration', '3.0', '--topics', TOPICS4)
+    assert read_json_line(pub, 40.0) == {'started': True}
+    sent = read_json_line(pub, 30.0)
+    assert pub.wait(timeout=10.0) == 0
+    rec.send_signal(signal.SIGINT)
+    assert rec.wait(timeout=15.0) == 0, (tmp_path / 'rec.log').read_text()
+
+    counts = bag_counts(bag)
+    expected = sent['counts']
+    assert all(n == 3000 for n in expected.values()), expected
+    assert {t: counts.get(t, 0) for t in expected} == expected  # nothing lost
+    assert 'recording 9 topics' in (tmp_path / 'rec.log').read_text()
+
+
+def test_bag_reads_back_with_anyreader_mcap_and_rclpy(tmp_path: Path, procs: Procs):
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from rosbags.highlevel import AnyReader
+    from sensor_msgs.msg import JointState
+
+    from eha_msgs_py import contract as c
+
+    env, ns, bag = ros_env(DOMAINS[1]), namespace(), tmp_path / 'bag'
+    rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log', 'chunk_bytes:=4096')
+    pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',
+                          '--duration', '0.5', '--topics', 'joint_states,controller_state')
+    read_json_line(pub, 40.0)
+    sent = read_json_line(pub, 30.0)
+    rec.send_signal(signal.SIGINT)
+    assert rec.wait(timeout=15.0) == 0
+    assert (bag / 'metadata.yaml').is_file() and (bag / 'bag.mcap').is_file()
+
+    # rosbags AnyReader + rclpy deserialization: the stamps are the publisher's sequence
+    with AnyReader([bag]) as reader:
+        conns = {x.topic: x for x in reader.connections}
+        js = conns[f'{ns}/joint_states']
+        assert js.msgtype == 'sensor_msgs/msg/JointState'
+        assert js.ext.offered_qos_profiles[0].depth == c.JOINT_STATES.depth
+        stamps = []
+        for _, _, raw in reader.messages(connections=[js]):
+            msg = deserialize_message(raw, JointState)
+            stamp, x1, _, _ = c.read_state(msg, 'eha_joint')
+            stamps.append(stamp)
+    assert len(stamps) == sent['counts'][f'{ns}/joint_states']
+    assert stamps[0] == sent['first_stamp_ns']
+    assert all(b - a == 1_000_000 for a, b in zip(stamps, stamps[1:]))
+
+    # the mcap reader: indexed summary, ros2msg schemas embedded, cdr messages
+    with (bag / 'bag.mcap').open('rb') as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == sum(sent['counts'].values())
+        assert len(summary.chunk_indexes) > 1  # small chunks
+        for schema in summary.schemas.values():
+            assert schema.encoding == 'ros2msg'
+            assert schema.name == 'sensor_msgs/msg/JointState'
+            assert 'std_msgs/Header header' in schema.data.decode()
+        for ch in summary.channels.values():
+            assert ch.message_encoding == 'cdr'
+        n = 0
+        for _, channel, message in reader.iter_messages(topics=[f'{ns}/controller_state']):
+            msg = deserialize_message(message.data, JointState)
+            assert list(msg.name) == [n for n, _ in c.CONTROLLER_SIGNALS]
+            n += 1
+        assert n == sent['counts'][f'{ns}/controller_state']
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_signal_mid_run_leaves_a_complete_bag(tmp_path: Path, procs: Procs, sig: int):
+    env, ns, bag = ros_env(DOMAINS[2]), namespace(), tmp_path / 'bag'
+    rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log')
+    pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',
+                          '--forever', '--topics', 'joint_states,valve_command,controller_state')
+    read_json_line(pub, 40.0)
+    time.sleep(1.5)
+    rec.send_signal(sig)  # mid-run: the publisher keeps going
+    assert rec.wait(timeout=15.0) == 0, (tmp_path / 'rec.log').read_text()
+    pub.send_signal(signal.SIGINT)
+    sent = read_json_line(pub, 15.0)
+
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with AnyReader([bag]) as reader:
+        assert {c.topic for c in reader.connections} == set(sent['counts'])
+        for conn in reader.connections:
+            assert 500 < conn.msgcount < sent['counts'][conn.topic]
+            stamps = [store.deserialize_cdr(raw, conn.msgtype).header.stamp
+                      for _, _, raw in reader.messages(connections=[conn])]
+            ns_ = [s.sec * 10**9 + s.nanosec for s in stamps]
+            # everything received in the recording window is there: no hole in the sequence
+            assert all(b - a == 1_000_000 for a, b in zip(ns_, ns_[1:]))
+    assert 'closed' in (tmp_path / 'rec.log').read_text()
