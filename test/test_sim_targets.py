@@ -1,0 +1,76 @@
+"""The issue's targets, measured by `eha sim --json` (2 s runs) and `eha check`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+PAPER = ['--params', 'config/paper.yaml', '--rate', '50000', '--delay', '0']
+
+
+def sim(*args: str) -> dict:
+    proc = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'sim', '--json', *args],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode in (0, 1), proc.stderr
+    return json.loads(proc.stdout)
+
+
+def check(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, '-m', 'eha_control.cli', 'check', *args, '--json'],
+                          capture_output=True, text=True, timeout=120, check=False)
+
+
+def test_paper_mode_case1_and_observer_worth() -> None:
+    on = sim(*PAPER, '--case', '1', '--noise', 'on')
+    assert on['stable'] and on['rms_e1_m'] <= 2.5e-6, on
+    quiet = sim(*PAPER, '--case', '1', '--noise', 'off')
+    assert quiet['mL_settle_s'] is not None and quiet['mL_settle_s'] <= 0.12, quiet
+    off = sim(*PAPER, '--case', '1', '--noise', 'on', '--observer', 'off')
+    assert off['rms_e1_m'] >= 50 * on['rms_e1_m'], (off, on)
+
+
+def test_paper_mode_case2() -> None:
+    res = sim(*PAPER, '--case', '2', '--noise', 'on')
+    assert res['stable'] and res['rms_e1_m'] <= 20e-6, res
+
+
+@pytest.mark.parametrize('case,limit', [(1, 5e-6), (2, 6e-6)])
+def test_1khz_design_nominal(case: int, limit: float) -> None:
+    res = sim('--params', 'config/eha.yaml', '--rate', '1000', '--delay', '1', '--noise', 'on',
+              '--case', str(case))
+    assert res['stable'] and res['rms_e1_m'] <= limit, res
+
+
+@pytest.mark.parametrize('name', ['alpha', 'gamma', 'm'])
+@pytest.mark.parametrize('factor', [0.8, 1.2])
+def test_1khz_design_stable_with_plant_off_by_20_percent(name: str, factor: float) -> None:
+    from eha_control.model import EHAParams
+
+    value = getattr(EHAParams(), name) * factor
+    for case in (1, 2):
+        res = sim('--params', 'config/eha.yaml', '--rate', '1000', '--delay', '1', '--case',
+                  str(case), '--set', f'eha_sim.{name}={value!r}')
+        assert res['stable'], res
+
+
+def test_check_flags_paper_gains_at_1khz() -> None:
+    proc = check('config/paper.yaml', '--rate', '1000', '--delay', '1')
+    assert proc.returncode == 1, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res['spectral_radius_nominal'] == pytest.approx(1.32, abs=0.02)
+    assert not res['stable']
+
+
+def test_check_passes_default_design() -> None:
+    proc = check('config/eha.yaml', '--rate', '1000', '--delay', '1')
+    assert proc.returncode == 0, proc.stdout
+    res = json.loads(proc.stdout)
+    assert res['spectral_radius_worst'] < 1.0 and res['spectral_radius_nominal'] < 1.0
+
+
+def test_check_paper_gains_fine_at_50khz() -> None:
+    assert check('config/paper.yaml', '--rate', '50000', '--delay', '0', '--points',
+                 '3').returncode == 0
