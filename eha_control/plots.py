@@ -6,7 +6,7 @@ instead of failing when it is missing.
 
 Panels (top to bottom, shared time axis):
 
-(a) x1 and x1d [mm]      (b) e1 = x1 - x1d [mm]      (c) u [mA]
+(a) x1 and x1d [mm]      (b) e1 = x1 - x1d [µm or mm]      (c) u [mA]
 (d) mL and mL_hat [N]    (e) tau_L and tau_L_hat [N]
 
 (d) and (e) are drawn when their series are given; a panel whose ground truth is missing
@@ -107,13 +107,17 @@ def paper_figure(
             ax.axvspan(0.0, min(TRANSIENT_S, t_end), color='0.88', zorder=0,
                        label=f'first {TRANSIENT_S:g} s (start-up)' if i == 0 else None)
         if name == 'x1':
-            ax.plot(t, x1d * 1e3, '--', color='tab:red', lw=1.2, label='x1d (reference)')
-            ax.plot(t, x1 * 1e3, color='tab:blue', lw=1.0, label='x1 (position)')
+            ax.plot(t, x1 * 1e3, color='tab:blue', lw=1.6, label='x1 (position)')
+            ax.plot(t, x1d * 1e3, '--', color='tab:red', lw=1.0, label='x1d (reference)')
             ax.set_ylabel('x1 [mm]')
         elif name == 'e1':
-            ax.plot(t, (x1 - x1d) * 1e3, color='tab:blue', lw=1.0, label='e1 = x1 - x1d')
+            e1 = x1 - x1d
+            finite = e1[np.isfinite(e1)]
+            small = finite.size > 0 and float(np.max(np.abs(finite))) < 1e-4
+            scale, unit = (1e6, 'µm') if small else (1e3, 'mm')
+            ax.plot(t, e1 * scale, color='tab:blue', lw=1.0, label='e1 = x1 - x1d')
             ax.axhline(0.0, color='0.5', lw=0.6)
-            ax.set_ylabel('e1 [mm]')
+            ax.set_ylabel(f'e1 [{unit}]')
         elif name == 'u':
             ax.plot(tu, u * 1e3, color='tab:green', lw=1.0, label='u (valve current)')
             if i_max is not None:

@@ -1,0 +1,465 @@
+"""``eha report BAG [--out DIR] [--json]`` — metrics JSON and the paper's figure from a bag.
+
+Reads any bag of this topic contract (lockstep or realtime sim, or a real actuator: no
+``sim/ground_truth``), intact or half-written (a SIGKILL'd recorder's bag is scanned record by
+record; ``eha bag repair`` makes it whole), and writes into ``DIR`` (default ``BAG/report``):
+
+* ``metrics.json`` — the keys of ``eha sim --json`` that a bag can give
+  (``eha_control.metrics.compute_metrics``: ``rms_e1_m``, ``max_abs_e1_m`` over t >= 0.1 s,
+  ``peak_abs_u_A``, ``saturation_s``, ``mL_settle_s``, ``stable`` ...), plus message counts
+  per topic, gaps (missing samples, samples without a command, late commands), the loop rate
+  and latency percentiles from the stamps, and how the bag was read;
+* ``figure.png`` — ``eha_control.plots.paper_figure``: (a) x1, x1d (b) e1 (c) u, and, when
+  the bag has ground truth, (d) mL, mL_hat (e) tau_L, tau_L_hat.
+
+Per-sample series are joined on the sample stamp (the contract stamps every message with the
+sample it belongs to).  x1 is the noise-free ``sim/ground_truth`` position when the bag has it
+(as ``eha sim`` uses the true state), else the measured ``joint_states`` position.  t = 0 is
+the first sample (simulated time starts at 0 in lockstep mode).
+
+Latency: ``latency_stamp_to_command_s`` is the receive time of ``valve_command`` in the bag
+minus its stamp (= the stamp of the state it answers); it needs stamps and the recorder on
+the same clock, so it is null in lockstep (simulated-time stamps).  ``latency_state_to_command_s``
+is the receive time of the command minus that of its state, both on the recorder's clock:
+valid in every mode.  A command is *late* when that exceeds one sample period.
+
+The limits used for ``saturation_s`` / ``stable`` (``i_max``, position range) come from the
+params YAML the recorder stored in the bag (``eha.params_yaml``), else ``--params``, else the
+package defaults (``params_source`` says which).  matplotlib is optional: without it the
+figure is skipped and the JSON says so.  Exit: 0 stable, 1 unstable or no usable samples,
+2 bad usage or unreadable bag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eha_control.metrics import TRANSIENT_S, compute_metrics
+
+__all__ = ['RunData', 'build_report', 'load_run', 'main']
+
+_SIM_TIME_MAX_NS = 10**15  #: stamps below ~11.6 days since the epoch are simulated time
+
+
+@dataclass
+class RunData:
+    """The run as per-sample arrays on the time base ``t`` [s] (complete samples only)."""
+
+    t: np.ndarray
+    x1: np.ndarray
+    x1d: np.ndarray
+    u: np.ndarray
+    mL: np.ndarray | None = None
+    mL_hat: np.ndarray | None = None
+    tau: np.ndarray | None = None
+    tau_hat: np.ndarray | None = None
+    x1_source: str = ''
+    facts: dict[str, Any] = field(default_factory=dict)
+
+
+def _pct(values: Sequence[float]) -> dict[str, float] | None:
+    if not len(values):
+        return None
+    a = np.asarray(values, dtype=float)
+    p = np.percentile(a, [50, 90, 99])
+    return {'p50': float(p[0]), 'p90': float(p[1]), 'p99': float(p[2]), 'max': float(a.max()),
+            'n': len(a)}
+
+
+def _match_topics(names: Sequence[str], ns: str | None) -> dict[str, str]:
+    """contract topic name -> bag topic name (relative ones under one namespace)."""
+    from eha_msgs_py.contract import JOINT_STATES, TOPICS
+
+    out: dict[str, str] = {}
+    if ns is None:
+        roots = sorted({n[: -len(JOINT_STATES.name)] for n in names
+                        if n.endswith('/' + JOINT_STATES.name)})
+        if len(roots) > 1:
+            msg = (f'the bag holds {JOINT_STATES.name} in several namespaces '
+                   f'({", ".join(r.rstrip("/") or "/" for r in roots)}); choose one with --ns')
+            raise ValueError(msg)
+        prefix = roots[0] if roots else '/'
+    else:
+        prefix = '/' + ns.strip('/') + '/' if ns.strip('/') else '/'
+    for t in TOPICS:
+        want = t.name if t.name.startswith('/') else prefix + t.name
+        if want in names:
+            out[t.name] = want
+    return out
+
+
+def _params(custom: dict[str, str], params_file: str | None) -> tuple[dict[str, Any], str]:
+    from eha_control.params import load_params
+
+    if params_file:
+        return load_params(params_file), params_file
+    text = custom.get('eha.params_yaml')
+    if text:
+        with tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False) as f:
+            f.write(text)
+        try:
+            return load_params(f.name), f"bag custom_data ({custom.get('eha.params_file', '')})"
+        finally:
+            Path(f.name).unlink(missing_ok=True)
+    return load_params(None), 'package defaults (the bag stores no params)'
+
+
+def _custom_data(path: Path) -> dict[str, str]:
+    meta = path / 'metadata.yaml'
+    if not meta.is_file():
+        return {}
+    try:
+        import yaml
+
+        info = yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
+        return {str(k): str(v) for k, v in (info.get('custom_data') or {}).items()}
+    except Exception:  # noqa: BLE001 - a damaged metadata.yaml only costs the params
+        return {}
+
+
+def load_run(path: str | Path, *, params_file: str | None = None,
+             ns: str | None = None) -> RunData:
+    """Read the bag and join its samples; ``facts`` holds counts, gaps, rates, latencies."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from eha_control.bag import open_messages
+    from eha_msgs_py import contract as C
+
+    path = Path(path)
+    custom = _custom_data(path) if path.is_dir() else {}
+    params, params_source = _params(custom, params_file)
+    joint = params['eha_sim']['joint_name']
+    store = get_typestore(Stores.ROS2_JAZZY)
+
+    it, how = open_messages(path)
+    raw: dict[str, list[tuple[int, bytes]]] = {}
+    types: dict[str, str] = {}
+    for topic, msgtype, t, data in it:
+        raw.setdefault(topic, []).append((t, data))
+        types[topic] = msgtype
+    counts = {k: len(v) for k, v in sorted(raw.items())}
+    topic_of = _match_topics(list(raw), ns)
+    invalid = 0
+    diverged = False
+
+    def msgs(contract_name: str) -> list[tuple[int, Any]]:
+        nonlocal invalid
+        name = topic_of.get(contract_name)
+        out = []
+        for t, data in raw.get(name, []) if name else []:
+            try:
+                out.append((t, store.deserialize_cdr(data, types[name])))
+            except Exception:  # noqa: BLE001 - a corrupt message is counted, not fatal
+                invalid += 1
+        return out
+
+    def check(err: Exception) -> None:
+        nonlocal invalid, diverged
+        invalid += 1
+        if 'non-finite' in str(err):
+            diverged = True
+
+    # joint_states: stamp -> (first receive time, x1 measured)
+    state: dict[int, tuple[int, float]] = {}
+    duplicates = 0
+    for rx, m in msgs(C.JOINT_STATES.name):
+        if joint not in list(m.name) and len(m.name):
+            joint = str(m.name[0])  # a driver with another joint name: use its first joint
+        try:
+            stamp, x1, _x2, _f = C.read_state(m, joint)
+        except C.ContractError as err:
+            check(err)
+            continue
+        if stamp in state:
+            duplicates += 1
+            continue
+        state[stamp] = (rx, float(x1))
+    cmd: dict[int, tuple[int, float]] = {}
+    for rx, m in msgs(C.VALVE_COMMAND.name):
+        try:
+            stamp, u = C.read_command(m, joint)
+        except C.ContractError as err:
+            check(err)
+            continue
+        cmd.setdefault(stamp, (rx, float(u)))
+    sig: dict[int, dict[str, float]] = {}
+    for _rx, m in msgs(C.CONTROLLER_STATE.name):
+        stamp, values = C.read_signals(m)
+        sig.setdefault(stamp, {k: float(v) for k, v in values.items()})
+    truth: dict[int, dict[str, float]] = {}
+    for _rx, m in msgs(C.GROUND_TRUTH.name):
+        stamp, values = C.read_signals(m)
+        truth.setdefault(stamp, {k: float(v) for k, v in values.items()})
+    ref: dict[int, float] = {}
+    if not sig and C.REFERENCE.name in topic_of:  # x1d from the reference preview instead
+        for _rx, m in msgs(C.REFERENCE.name):
+            try:
+                pts = C.read_reference(m, joint)
+            except C.ContractError as err:
+                check(err)
+                continue
+            if pts:
+                ref.setdefault(pts[0][0], pts[0][1][0])
+
+    stamps = np.array(sorted(state), dtype=np.int64)
+    rate_param = float(params['eha_controller']['rate_hz'])
+    dt_ns = int(round(1e9 / rate_param))
+    if len(stamps) > 1:
+        d = np.diff(stamps)
+        dt_ns = int(np.median(d))
+    sim_time = bool(len(stamps) and stamps[0] < _SIM_TIME_MAX_NS)
+    t0 = 0 if sim_time else (int(stamps[0]) if len(stamps) else 0)
+
+    # gaps: samples missing from the stamp sequence, samples with no command, late commands
+    missing = 0
+    largest_gap = 0.0
+    if len(stamps) > 1 and dt_ns > 0:
+        d = np.diff(stamps)
+        holes = d[d > 1.5 * dt_ns]
+        missing = int(np.sum(np.round(holes / dt_ns) - 1))
+        largest_gap = float(d.max()) * 1e-9
+    no_cmd = [s for s in stamps if s not in cmd]
+    lat_state_cmd = [(cmd[s][0] - state[s][0]) * 1e-9 for s in stamps if s in cmd]
+    lat_stamp_cmd = None if sim_time else [(rx - s) * 1e-9 for s, (rx, _) in cmd.items()]
+    late = sum(1 for v in lat_state_cmd if v > dt_ns * 1e-9)
+    rx_times = [state[s][0] for s in stamps]
+    wall_span = (max(rx_times) - min(rx_times)) * 1e-9 if rx_times else 0.0
+    stamp_span = float(stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else 0.0
+
+    # the joined series: samples that have x1, x1d and u
+    has_truth = bool(truth)
+    keep = []
+    for s in stamps:
+        s = int(s)
+        x1d = sig[s].get('x1d') if s in sig else ref.get(s)
+        u = cmd[s][1] if s in cmd else (sig[s].get('u') if s in sig else None)
+        if x1d is None or u is None:
+            continue
+        x1 = truth[s]['x1'] if has_truth and s in truth and 'x1' in truth[s] else (
+            None if has_truth else state[s][1])
+        if x1 is None:
+            continue
+        keep.append((s, x1, x1d, u))
+    arr = np.array([k[1:] for k in keep], dtype=float).reshape(-1, 3)
+    st = np.array([k[0] for k in keep], dtype=np.int64)
+    t = (st - t0) * 1e-9
+
+    def series(src: dict[int, dict[str, float]], key: str) -> np.ndarray | None:
+        if not src:
+            return None
+        v = np.array([src.get(int(s), {}).get(key, np.nan) for s in st], dtype=float)
+        return None if not v.size or np.all(np.isnan(v)) else v
+
+    run = RunData(
+        t=t, x1=arr[:, 0], x1d=arr[:, 1], u=arr[:, 2],
+        mL=series(truth, 'mL'), tau=series(truth, 'tau_L'),
+        mL_hat=series(sig, 'mL_hat'), tau_hat=series(sig, 'tau_L_hat'),
+        x1_source=('sim/ground_truth (noise-free)' if has_truth
+                   else 'joint_states (measured)'),
+    )
+    if not has_truth:  # hardware: no ground truth, so panels (d) and (e) are left out
+        run.mL_hat = run.tau_hat = None
+        run.facts['estimates_without_truth'] = bool(sig)
+    mode = ('lockstep (simulated time)' if sim_time else 'realtime') if has_truth else (
+        'hardware (no sim/ground_truth)')
+    run.facts.update({
+        'bag': str(path),
+        'read_with': how['reader'],
+        'bag_intact': bool(how['intact']),
+        'bag_warning': how.get('warning'),
+        'mode': mode,
+        'joint': joint,
+        'params_source': params_source,
+        'params': params,
+        'topics': {t: {'type': types[t], 'count': n} for t, n in counts.items()},
+        'message_counts': counts,
+        'contract_topics_found': topic_of,
+        'invalid_messages': invalid,
+        'diverged': diverged,
+        'samples_in_bag': len(stamps),
+        'samples_used': len(st),
+        'gaps': {
+            'sample_period_s': dt_ns * 1e-9,
+            'missing_samples': missing,
+            'largest_gap_s': largest_gap,
+            'duplicate_samples': duplicates,
+            'samples_without_command': len(no_cmd),
+            'late_commands': late,
+            'late_threshold_s': dt_ns * 1e-9,
+        },
+        'loop_rate_hz': (len(stamps) - 1) / stamp_span if stamp_span > 0 else None,
+        'nominal_rate_hz': rate_param,
+        'received_rate_hz': (len(stamps) - 1) / wall_span if wall_span > 0 else None,
+        'realtime_factor': stamp_span / wall_span if wall_span > 0 else None,
+        'latency_stamp_to_command_s': _pct(lat_stamp_cmd) if lat_stamp_cmd is not None
+        else None,
+        'latency_state_to_command_s': _pct(lat_state_cmd),
+        'stamp_clock': 'simulated' if sim_time else 'ROS/system time',
+    })
+    return run
+
+
+def build_report(path: str | Path, *, params_file: str | None = None,
+                 ns: str | None = None) -> tuple[dict[str, Any], RunData]:
+    """The metrics dict (``metrics.json``) and the joined series of the bag at ``path``."""
+    from eha_control.params import plant_config
+
+    run = load_run(path, params_file=params_file, ns=ns)
+    f = run.facts
+    params = f.pop('params')
+    pc = plant_config(params['eha_sim'])
+    i_max = min(float(params['eha_controller']['i_max']), float(params['eha_sim']['i_max']))
+    if len(run.t):
+        m = compute_metrics(
+            t=run.t, x1=run.x1, x1d=run.x1d, u=run.u,
+            mL=run.mL, mL_hat=run.mL_hat if run.mL is not None else None,
+            i_max=i_max, position_limit=pc.noise.position_range / 2.0,
+            diverged=bool(f['diverged']), duration=float(run.t[-1]),
+        )
+    else:
+        m = compute_metrics(t=np.zeros(0), x1=np.zeros(0), x1d=np.zeros(0), u=np.zeros(0),
+                            mL=None, mL_hat=None, i_max=i_max, position_limit=1.0,
+                            diverged=False, duration=0.0)
+        m['stable'] = False
+    out: dict[str, Any] = dict(m)
+    out.update({
+        'case': params['eha_sim']['load_case'],
+        'rate_hz': f['nominal_rate_hz'],
+        'noise': params['eha_sim']['noise'],
+        'observer': params['eha_controller']['observer'],
+        'seed': params['eha_sim']['seed'],
+        'i_max_A': i_max,
+        'x1_source': run.x1_source,
+        'transient_s': TRANSIENT_S,
+    })
+    if f['mode'].startswith('hardware'):
+        out['case'] = out['noise'] = out['seed'] = None
+    out.update(f)
+    return out, run
+
+
+def _title(path: Path, m: dict[str, Any]) -> str:
+    def um(v: float | None) -> str:
+        return f'{v * 1e6:.1f} µm' if v is not None else 'n/a'
+
+    u = m.get('peak_abs_u_A')
+    parts = [f"RMS e1 {um(m['rms_e1_m'])}", f"max |e1| {um(m['max_abs_e1_m'])} (t >= "
+             f'{TRANSIENT_S:g} s)', 'peak |u| ' + (f'{u * 1e3:.1f} mA' if u is not None
+                                                    else 'n/a'),
+             f"saturated {m['saturation_s']:.3f} s"]
+    if m.get('mL_settle_s') is not None:
+        parts.append(f"mL settles {m['mL_settle_s']:.3f} s")
+    gaps = m['gaps']
+    head = (f"{path.name}: {m['mode']}, {m['samples_used']} samples, "
+            f"{'stable' if m['stable'] else 'UNSTABLE'}, {gaps['missing_samples']} missing / "
+            f"{gaps['late_commands']} late")
+    return head + '\n' + ', '.join(parts)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        return _jsonable(v.item())
+    return v
+
+
+def write_report(bag: str | Path, out_dir: str | Path | None = None, *,
+                 params_file: str | None = None, ns: str | None = None) -> dict[str, Any]:
+    """Write ``metrics.json`` and ``figure.png`` for ``bag``; returns the metrics (with paths)."""
+    bag = Path(bag)
+    out = Path(out_dir) if out_dir else (bag / 'report' if bag.is_dir()
+                                         else bag.parent / f'{bag.stem}_report')
+    metrics, run = build_report(bag, params_file=params_file, ns=ns)
+    out.mkdir(parents=True, exist_ok=True)
+    png = out / 'figure.png'
+    metrics['plot'] = None
+    if len(run.t) < 2:
+        metrics['plot_skipped'] = 'fewer than 2 complete samples in the bag'
+    else:
+        from eha_control import plots
+
+        try:
+            plots.paper_figure(png, run.t, run.x1, run.x1d, run.u, mL=run.mL,
+                               mL_hat=run.mL_hat, tau=run.tau, tau_hat=run.tau_hat,
+                               title=_title(bag, metrics), i_max=metrics['i_max_A'])
+            metrics['plot'] = str(png)
+        except plots.PlotUnavailable as err:
+            metrics['plot_skipped'] = str(err)
+    js = out / 'metrics.json'
+    metrics['metrics_json'] = str(js)
+    js.write_text(json.dumps(_jsonable(metrics), indent=2) + '\n')
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog='eha report', description='Metrics JSON and the paper figure from a bag of this '
+        'contract (lockstep, realtime or hardware; intact or half-written).')
+    ap.add_argument('bag', help='bag folder (metadata.yaml + .mcap) or .mcap file')
+    ap.add_argument('--out', metavar='DIR', default=None, help='output folder (BAG/report)')
+    ap.add_argument('--json', action='store_true', help='print the metrics as one JSON object')
+    ap.add_argument('--params', metavar='YAML', default=None,
+                    help="the run's params file, if the bag does not store it")
+    ap.add_argument('--ns', default=None, help='namespace of the run, if the bag holds several')
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as e:
+        return int(e.code or 0)
+    from eha_control.bag import BagError
+    from eha_control.params import ParamError
+
+    if not Path(args.bag).exists():
+        print(f'eha report: {args.bag}: no such bag', file=sys.stderr)
+        return 2
+    try:
+        m = write_report(args.bag, args.out, params_file=args.params, ns=args.ns)
+    except (BagError, ParamError, ValueError, OSError) as err:
+        print(f'eha report: {err}', file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(_jsonable(m)))
+    else:
+        rms, mx, u = m['rms_e1_m'], m['max_abs_e1_m'], m['peak_abs_u_A']
+        g = m['gaps']
+        print(f"{m['bag']}: {m['mode']}, {m['samples_used']} samples over "
+              f"{m['duration_s']:.3f} s: {'stable' if m['stable'] else 'UNSTABLE'}")
+        if not m['bag_intact']:
+            print(f"  warning: {m['bag_warning']} (read by scanning; `eha bag repair` fixes it)")
+        if rms is not None:
+            print(f'  RMS e1 {rms * 1e6:.3f} um, max |e1| {mx * 1e6:.3f} um (t >= '
+                  f'{TRANSIENT_S:g} s), peak |u| {u * 1e3:.3f} mA, saturated '
+                  f"{m['saturation_s']:.3f} s, mL settles at {m['mL_settle_s']} s")
+        lr = m['loop_rate_hz']
+        print(f"  loop {lr:.1f} Hz" if lr else '  loop rate n/a', end='')
+        lat = m['latency_state_to_command_s']
+        if lat:
+            print(f", state->command p50 {lat['p50'] * 1e3:.3f} ms p99 "
+                  f"{lat['p99'] * 1e3:.3f} ms", end='')
+        print(f"; {g['missing_samples']} missing samples, {g['samples_without_command']} "
+              f"without command, {g['late_commands']} late")
+        for topic, n in m['message_counts'].items():
+            print(f'  {topic:<32} {n}')
+        print(f"  metrics: {m['metrics_json']}")
+        print(f"  figure:  {m['plot']}" if m['plot'] else f"  figure skipped: {m['plot_skipped']}")
+    if m['samples_used'] == 0:
+        return 1
+    return 0 if m['stable'] else 1
+
+
+if __name__ == '__main__':  # pragma: no cover
+    sys.exit(main())

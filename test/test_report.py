@@ -1,0 +1,214 @@
+"""eha report on bags built directly with rosbags' Writer from synthetic serialized messages:
+an offline closed-loop run written as a lockstep, realtime or hardware bag, intact, truncated
+(SIGKILL'd) and with holes.  No ROS processes."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rosbags')
+
+from eha_control import report  # noqa: E402
+from eha_control.bag import BagWriter, contract_qos  # noqa: E402
+from eha_control.offline import simulate  # noqa: E402
+from eha_control.params import config_path, load_params  # noqa: E402
+from eha_msgs_py import contract as C  # noqa: E402
+
+JS = 'sensor_msgs/msg/JointState'
+
+
+@pytest.fixture(scope='module')
+def run():
+    params = load_params(config_path('eha.yaml'))
+    return simulate(params, duration=0.6, delay=1), params
+
+
+def _store():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def write_run_bag(path: Path, res, *, mode: str = 'lockstep', drop: set[int] = frozenset(),
+                  late: set[int] = frozenset(), chunk_bytes: int = 1 << 16,
+                  params_file: Path | None = None, ns: str = '') -> Path:
+    """Write ``res`` (an ``offline.SimResult``) as the nodes would publish it."""
+    store = _store()
+    T = store.types
+
+    def stamp(ns_: int):
+        return T['builtin_interfaces/msg/Time'](sec=ns_ // 10**9, nanosec=ns_ % 10**9)
+
+    def js(st: int, names, pos, vel=(), eff=()):
+        return store.serialize_cdr(T[JS](
+            header=T['std_msgs/msg/Header'](stamp=stamp(st), frame_id=''), name=list(names),
+            position=np.array(pos, dtype=float), velocity=np.array(vel, dtype=float),
+            effort=np.array(eff, dtype=float)), JS)
+
+    custom = {'eha.params_yaml': params_file.read_text(),
+              'eha.params_file': str(params_file)} if params_file else {}
+    w = BagWriter(path, chunk_bytes=chunk_bytes, custom_data=custom)
+    q = [contract_qos(True, 10, False)]
+    conns = {n: w.add_topic(f'{ns}/{n}', JS, q) for n in (
+        C.JOINT_STATES.name, C.VALVE_COMMAND.name, C.CONTROLLER_STATE.name,
+        C.APPLIED_CURRENT.name) + ((C.GROUND_TRUTH.name,) if mode != 'hardware' else ())}
+    clock = w.add_topic('/clock', 'rosgraph_msgs/msg/Clock', q) if mode == 'lockstep' else None
+    dt = 1_000_000
+    epoch = 0 if mode == 'lockstep' else 1_700_000_000 * 10**9
+    rx0 = 1_700_000_000 * 10**9 + 5 * 10**8
+    a = res.params['eha_sim']['A']
+    for k in range(len(res.t)):
+        if k in drop:
+            continue
+        st = epoch + k * dt
+        rx = rx0 + k * dt if mode == 'lockstep' else st + 50_000
+        if clock is not None:
+            w.write(clock, rx, store.serialize_cdr(T['rosgraph_msgs/msg/Clock'](
+                clock=stamp(st)), 'rosgraph_msgs/msg/Clock'))
+        y = res.y[k]
+        w.write(conns[C.JOINT_STATES.name], rx,
+                js(st, ['eha_joint'], [y[0]], [y[1]], [C.force_from_pressure(a, y[2])]))
+        if mode != 'hardware':
+            x = res.x[k]
+            w.write(conns[C.GROUND_TRUTH.name], rx + 1000, js(
+                st, [n for n, _ in C.GROUND_TRUTH_SIGNALS],
+                [x[0], x[1], x[2], res.mL[k], res.tau[k]]))
+        lat = 3 * dt if k in late else 200_000
+        sig = [res.x[k][0] - res.ref[k][0], res.ref[k][0], res.mL_hat[k], res.tau_hat[k], 0.0,
+               res.u[k]]
+        w.write(conns[C.CONTROLLER_STATE.name], rx + lat,
+                js(st, [n for n, _ in C.CONTROLLER_SIGNALS], sig))
+        w.write(conns[C.VALVE_COMMAND.name], rx + lat, js(st, ['eha_joint'], [], [], [res.u[k]]))
+        w.write(conns[C.APPLIED_CURRENT.name], rx + dt, js(st, ['eha_joint'], [], [],
+                                                          [res.u_applied[k]]))
+    w.close()
+    return path
+
+
+def test_lockstep_bag_gives_the_offline_metrics(tmp_path: Path, run):
+    res, _ = run
+    bag = write_run_bag(tmp_path / 'lock', res, params_file=config_path('eha.yaml'))
+    m = report.write_report(bag)
+    for key in ('rms_e1_m', 'max_abs_e1_m', 'peak_abs_u_A', 'rms_u_A', 'saturation_s',
+                'stable', 'samples'):
+        want, got = res.metrics[key], m[key]
+        if isinstance(want, float):
+            assert got == pytest.approx(want, rel=1e-9, abs=1e-15), key
+        else:
+            assert got == want, key
+    assert m['mL_settle_s'] == res.metrics['mL_settle_s']
+    assert m['mode'].startswith('lockstep')
+    assert m['params_source'].startswith('bag custom_data')
+    assert m['gaps']['missing_samples'] == 0 and m['gaps']['late_commands'] == 0
+    assert m['latency_stamp_to_command_s'] is None  # simulated-time stamps
+    assert m['latency_state_to_command_s']['p50'] == pytest.approx(0.2e-3)
+    assert m['loop_rate_hz'] == pytest.approx(1000.0)
+    assert m['message_counts']['/joint_states'] == len(res.t)
+    assert m['message_counts']['/clock'] == len(res.t)
+    assert m['x1_source'].startswith('sim/ground_truth')
+    saved = json.loads(Path(m['metrics_json']).read_text())
+    assert saved['rms_e1_m'] == pytest.approx(m['rms_e1_m'])
+    png = Path(m['plot'])
+    assert png.is_file() and png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_realtime_bag_with_holes_and_late_commands(tmp_path: Path, run):
+    res, _ = run
+    bag = write_run_bag(tmp_path / 'rt', res, mode='realtime', drop={100, 101, 102, 300},
+                        late={200, 201})
+    m = report.write_report(bag, tmp_path / 'out')
+    assert m['mode'] == 'realtime'
+    assert m['gaps']['missing_samples'] == 4
+    assert m['gaps']['largest_gap_s'] == pytest.approx(4e-3)
+    assert m['gaps']['late_commands'] == 2
+    assert m['samples_used'] == len(res.t) - 4
+    lat = m['latency_stamp_to_command_s']
+    assert lat['p50'] == pytest.approx(0.25e-3) and lat['max'] == pytest.approx(3.05e-3)
+    assert m['params_source'].startswith('package defaults')
+    assert (tmp_path / 'out' / 'metrics.json').is_file()
+    assert m['rms_e1_m'] == pytest.approx(res.metrics['rms_e1_m'], rel=0.05)
+
+
+def test_hardware_bag_has_no_ground_truth_panels(tmp_path: Path, run, monkeypatch):
+    res, _ = run
+    bag = write_run_bag(tmp_path / 'hw', res, mode='hardware', ns='/arm')
+    calls = {}
+    from eha_control import plots
+
+    real = plots.paper_figure
+
+    def spy(path, t, x1, x1d, u, mL=None, mL_hat=None, tau=None, tau_hat=None, **kw):
+        calls.update(mL=mL, mL_hat=mL_hat, tau=tau, tau_hat=tau_hat)
+        return real(path, t, x1, x1d, u, mL, mL_hat, tau, tau_hat, **kw)
+
+    monkeypatch.setattr(plots, 'paper_figure', spy)
+    m = report.write_report(bag)
+    assert m['mode'].startswith('hardware')
+    assert m['x1_source'] == 'joint_states (measured)'
+    assert m['mL_settle_s'] is None and m['case'] is None
+    assert all(v is None for v in calls.values())  # panels (d), (e) left out
+    assert m['contract_topics_found']['joint_states'] == '/arm/joint_states'
+    # x1 measured: the true error plus the position sensor noise (sigma = frac * range)
+    p = res.params['eha_sim']
+    sigma = p['position_noise_frac'] * p['position_range'] if p['noise'] else 0.0
+    want = math.hypot(res.metrics['rms_e1_m'], sigma)
+    assert m['rms_e1_m'] == pytest.approx(want, rel=0.2)
+
+
+@pytest.mark.parametrize('frac', [0.0, 0.05, 0.3, 0.8, 0.999])
+def test_truncated_bag_never_crashes_the_report(tmp_path: Path, run, frac: float):
+    res, _ = run
+    good = write_run_bag(tmp_path / 'good', res, chunk_bytes=4096)
+    data = (good / 'good.mcap').read_bytes()
+    bad = tmp_path / 'bad'
+    bad.mkdir()
+    (bad / 'bad.mcap').write_bytes(data[: int(len(data) * frac)])
+    rc = report.main([str(bad), '--json'])
+    assert rc in (0, 1)
+    m = json.loads((bad / 'report' / 'metrics.json').read_text())
+    assert m['bag_intact'] is False
+    assert m['samples_used'] <= len(res.t)
+    if frac >= 0.3:
+        assert m['samples_used'] > 0 and m['plot']
+
+
+def test_report_cli_json_and_errors(tmp_path: Path, run, capsys: pytest.CaptureFixture[str]):
+    res, _ = run
+    bag = write_run_bag(tmp_path / 'b', res)
+    assert report.main([str(bag), '--json', '--out', str(tmp_path / 'o')]) in (0, 1)
+    m = json.loads(capsys.readouterr().out)
+    assert set(res.metrics) <= set(m)
+    assert all(not (isinstance(v, float) and math.isnan(v)) for v in m.values())
+    assert report.main([str(tmp_path / 'nope')]) == 2
+    assert report.main([str(bag)]) in (0, 1)
+    out = capsys.readouterr().out
+    assert 'RMS e1' in out and 'figure:' in out
+
+
+def test_report_without_matplotlib_skips_the_plot(tmp_path: Path, run, monkeypatch):
+    from eha_control import plots
+
+    res, _ = run
+    bag = write_run_bag(tmp_path / 'b', res)
+    monkeypatch.setattr(plots, 'matplotlib_available', lambda: False)
+    m = report.write_report(bag)
+    assert m['plot'] is None and 'matplotlib' in m['plot_skipped']
+    assert m['rms_e1_m'] is not None
+
+
+def test_two_namespaces_need_ns(tmp_path: Path, run):
+    res, _ = run
+    bag = tmp_path / 'two'
+    write_run_bag(bag, res, ns='/a')
+    # a second run in another namespace, written into a copy next to it
+    with pytest.raises(ValueError, match='--ns'):
+        report._match_topics(['/a/joint_states', '/b/joint_states'], None)
+    assert report._match_topics(['/a/joint_states', '/b/joint_states'], 'b') == {
+        'joint_states': '/b/joint_states'}
+    m = report.write_report(bag, ns='a')
+    assert m['samples_used'] == len(res.t)
