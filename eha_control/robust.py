@@ -8,8 +8,9 @@ controller would.  Run i's sensor noise is seeded with ``eha_sim.seed + i``.
 The loop is ``offline.simulate`` written over arrays, operation for operation:
 
 * the plant is ``model.ETDIntegrator`` (ETDRK2 with the exact linear part) with per-run
-  matrices, the same sub-step h = T / ceil(T / max_step), zero-order hold, the same load
-  tau_L = mL(t) sin(d x1) and the same noise draws (``SensorNoise``: three normals per sample);
+  matrices (its two matrix-vector products one ``einsum`` over the runs), the same sub-step
+  h = T / ceil(T / max_step), zero-order hold, the same load tau_L = mL(t) sin(d x1) and the
+  same noise draws (``SensorNoise``: three normals per sample);
 * the controller is ``controller.Controller``: the load observer (``LoadObserver.update``
   itself runs on the arrays; only its ``z_dot`` is re-written with NumPy), the model-based
   prediction over the ``delay_comp`` commands in flight (the nominal ``ETDIntegrator``), the
@@ -61,7 +62,8 @@ class BatchResult:
     t: np.ndarray  #: sample times (n,)
     x: np.ndarray | None = None  #: true state (n, N, 3) with ``record=True``
     u: np.ndarray | None = None  #: commanded current (n, N) with ``record=True``
-    wall_s: float = 0.0
+    wall_s: float = 0.0  #: wall-clock time of the batch [s]
+    cpu_s: float = 0.0  #: CPU time of this process during the batch [s]
 
 
 def draw_factors(n: int, spread: float, seed: int) -> dict[str, np.ndarray]:
@@ -124,6 +126,54 @@ class _VecETD:
             a2 + p2[1][0] * d2 + p2[1][1] * d3,
             a3 + p2[2][0] * d2 + p2[2][1] * d3,
         )
+
+
+class _BatchPlant:
+    """N plants, each with its own ``ETDIntegrator`` matrices, advanced one sample at a time.
+
+    The same ETDRK2 step as ``ETDIntegrator.step`` (and as ``_VecETD``), arranged for speed:
+    the state is one (3, N) array and the two matrix-vector products of a step are single
+    ``einsum`` calls over the runs; the load term folds -mL(t)/m into one factor.  Only the
+    order of the floating-point sums differs from the scalar step (~1e-16 relative).
+    """
+
+    def __init__(self, integrators: list[ETDIntegrator], mL: np.ndarray, d: float,
+                 case: int, mod_freq_hz: float) -> None:
+        n = len(integrators)
+        self.h = integrators[0].h
+        m1 = np.empty((3, 5, n))  # [e^{Lh} | h phi1 columns 1, 2] per run
+        m2 = np.empty((3, 2, n))  # h phi2 columns 1, 2 per run
+        for k, it in enumerate(integrators):
+            for i in range(3):
+                m1[i, 0:3, k] = it._e[i]
+                m1[i, 3:5, k] = it._p1[i]
+                m2[i, :, k] = it._p2[i]
+        self.m1, self.m2 = m1, m2
+        self.g = np.array([it._g for it in integrators])
+        self.ps = np.array([it._ps for it in integrators])
+        self.neg_load = -mL * np.array([it._inv_m for it in integrators])  # -mL / m
+        self.d, self.case, self.f = d, case, mod_freq_hz
+        self.z = np.empty((5, n))
+        self.dn = np.empty((2, n))
+
+    def _mod(self, t: float) -> float:
+        return 1.0 + math.sin(2.0 * math.pi * self.f * t) if self.case == 2 else 1.0
+
+    def advance(self, x: np.ndarray, u: np.ndarray, t0: float, substeps: int) -> np.ndarray:
+        """``substeps`` steps of h from t0 with the current u held; x is (3, N)."""
+        s = np.where(u < 0.0, -1.0, 1.0)
+        gu = self.g * u
+        z, dn, h, d = self.z, self.dn, self.h, self.d
+        for i in range(substeps):
+            t = t0 + i * h
+            z[0:3] = x
+            z[3] = self.neg_load * self._mod(t) * np.sin(d * x[0])
+            z[4] = gu * np.sqrt(np.maximum(self.ps - s * x[2], 0.0))
+            a = np.einsum('ijn,jn->in', self.m1, z)
+            dn[0] = self.neg_load * self._mod(t + h) * np.sin(d * a[0]) - z[3]
+            dn[1] = gu * np.sqrt(np.maximum(self.ps - s * a[2], 0.0)) - z[4]
+            x = a + np.einsum('ijn,jn->in', self.m2, dn)
+        return x
 
 
 def _root(p: EHAParams, x3: np.ndarray, sign_u: np.ndarray) -> np.ndarray:
@@ -261,7 +311,7 @@ def simulate_batch(
     record: bool = False,
 ) -> BatchResult:
     """Run N = len(factors[...]) closed loops at once; plant parameter = nominal * factor."""
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     if delay < 0:
         msg = f'delay must be >= 0 samples, got {delay}'
         raise ValueError(msg)
@@ -297,7 +347,6 @@ def simulate_batch(
     dt = 1.0 / pc0.rate_hz
     substeps = max(1, math.ceil(dt / pc0.max_step - 1e-9))
     h = dt / substeps
-    plant = _VecETD([ETDIntegrator(pc.params, h) for pc in pcs])
     ctrl = _VecController(cc, n_runs)
     n = int(round(duration * pc0.rate_hz)) + 1
     t = np.arange(n) * dt
@@ -310,16 +359,14 @@ def simulate_batch(
         for i, s in enumerate(seeds):
             noise[:, :, i] = np.random.default_rng(int(s)).standard_normal((n, 3)).T
     mL = np.array([pc.load.mL for pc in pcs])
-    case, f_mod = pc0.load.case, pc0.load.mod_freq_hz
-    d_plant = pc0.params.d
+    plant = _BatchPlant([ETDIntegrator(pc.params, h) for pc in pcs], mL, pc0.params.d,
+                        pc0.load.case, pc0.load.mod_freq_hz)
     a_plant, a_model = pc0.params.A, cc.model.A
     lim_plant = pc0.i_max
     ps_plant = np.array([pc.params.Ps for pc in pcs])
     pos_limit = noise_cfg.position_range / 2.0
 
-    x1 = np.full(n_runs, float(pc0.x0[0]))
-    x2 = np.full(n_runs, float(pc0.x0[1]))
-    x3 = np.full(n_runs, float(pc0.x0[2]))
+    x = np.repeat(np.asarray(pc0.x0, dtype=float)[:, None], n_runs, axis=1)  # (3, N)
     alive = np.ones(n_runs, dtype=bool)
     x1_hist = np.full((n, n_runs), np.nan)
     u_hist = np.full((n, n_runs), np.nan)
@@ -327,14 +374,10 @@ def simulate_batch(
     ref_hist = np.empty(n)
     in_flight: deque[np.ndarray] = deque(np.zeros(n_runs) for _ in range(delay))
 
-    def amplitude(tt: float) -> Any:
-        if case == 2:
-            return mL * (1.0 + math.sin(2.0 * math.pi * f_mod * tt))
-        return mL
-
     with np.errstate(all='ignore'):
         for k in range(n):
             tk = k * dt
+            x1, x2, x3 = x[0], x[1], x[2]
             if noise_cfg.enabled:
                 y1 = x1 + sig[0] * noise[0, k]
                 y2 = x2 + sig[1] * noise[1, k]
@@ -354,18 +397,7 @@ def simulate_batch(
             if k == n - 1:
                 break
             u = np.clip(np.where(alive, ua, 0.0), -lim_plant, lim_plant)
-            s = np.where(u < 0.0, -1.0, 1.0)
-            n1, n2_, n3_ = x1, x2, x3
-            for i in range(substeps):
-                ti = tk + i * h
-                amp0, amp1 = amplitude(ti), amplitude(ti + h)
-                n1, n2_, n3_ = plant.step(
-                    n1, n2_, n3_, u, s,
-                    lambda q, a=amp0: a * np.sin(d_plant * q),
-                    lambda q, a=amp1: a * np.sin(d_plant * q))
-            x1 = np.where(alive, n1, x1)
-            x2 = np.where(alive, n2_, x2)
-            x3 = np.where(alive, n3_, x3)
+            x = np.where(alive, plant.advance(x, u, tk, substeps), x)
 
     # metrics.compute_metrics, column by column
     e1 = x1_hist - ref_hist[:, None]
@@ -389,7 +421,7 @@ def simulate_batch(
         factors={k_: np.asarray(v, dtype=float) for k_, v in factors.items()},
         seeds=seeds, rms_e1_m=rms, max_abs_e1_m=mx, peak_abs_u_A=peak_u, rms_u_A=rms_u,
         stable=stable, t=t, x=x_hist, u=u_hist if record else None,
-        wall_s=time.perf_counter() - t_start)
+        wall_s=time.perf_counter() - t_start, cpu_s=time.process_time() - c_start)
 
 
 def summary(res: BatchResult) -> dict[str, Any]:
@@ -464,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
     out.update({
         'params': path, 'rate_hz': rate, 'delay': delay, 'spread': args.spread,
         'draw_seed': draw_seed, 'duration_s': args.duration, 'drawn': list(DRAWN),
-        'case': params['eha_sim']['load_case'], 'wall_s': res.wall_s,
+        'case': params['eha_sim']['load_case'], 'wall_s': res.wall_s, 'cpu_s': res.cpu_s,
         'realtime_factor': run_seconds / res.wall_s if res.wall_s > 0 else None,
     })
     if args.json:
@@ -480,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"worst {r['worst'] * 1e6:.3f} (run {out['worst_run']['index']})")
             print(f"  max |e1| [um]: median {out['max_abs_e1_m']['median'] * 1e6:.3f}, "
                   f"worst {out['max_abs_e1_m']['worst'] * 1e6:.3f}")
-        print(f"  {run_seconds:g} run-seconds in {res.wall_s:.2f} s wall "
+        print(f"  {run_seconds:g} run-seconds in {res.wall_s:.2f} s wall, {res.cpu_s:.2f} s CPU "
               f"({out['realtime_factor']:.0f}x real time, aggregate)")
     return 0 if out['stable_fraction'] == 1.0 else 1
 
