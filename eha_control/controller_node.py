@@ -1,0 +1,231 @@
+"""``eha_controller`` node: ``eha_control.controller.Controller`` on the topic contract.
+
+On each ``joint_states`` sample (stamp t_k) it calls ``Controller.step(t, y1, y2, y3, ref)``
+with ``y3 = pressure_from_force(model A, effort)`` and ``ref`` = the reference at
+``ref_time(t)``, and at once publishes ``valve_command`` (stamped t_k) and ``controller_state``.
+
+The reference comes as ``JointTrajectory`` previews.  When the needed time is one of the
+received points it is used as is (lockstep: bit-exact with ``offline.simulate``); otherwise
+the latest point at or before it is extrapolated with its derivatives (Taylor, third order).
+If no point at or before the needed time has arrived yet:
+
+* lockstep (``use_sim_time: true``): the sample waits until it has (deterministic runs);
+* realtime: the sample waits until the next state arrives, then it is dropped (counted,
+  warned); a needed time earlier than every received point uses the earliest point.
+
+A state re-published with the stamp of the last processed sample (the sim's start-up
+handshake) gets the same command again; the controller is not stepped twice.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import sys
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+from rclpy.node import Node
+
+from eha_control import params as P
+from eha_control.controller import Controller
+from eha_control.ros_params import declare_schema, guard_live_changes, run_node
+from eha_msgs_py import contract as C
+
+__all__ = ['ControllerNode', 'ReferenceBuffer', 'main']
+
+SECTION = 'eha_controller'
+RefSample = tuple[float, float, float, float]
+
+
+class ReferenceBuffer:
+    """Reference points by time [ns]: exact look-up, else Taylor from the latest earlier one."""
+
+    def __init__(self, keep_ns: int) -> None:
+        self.keep_ns = keep_ns
+        self.points: dict[int, RefSample] = {}
+        self.times: list[int] = []  #: sorted
+
+    def add(self, samples: list[tuple[int, RefSample]]) -> None:
+        pts, times = self.points, self.times
+        for t, vals in samples:
+            if t not in pts:
+                if times and t < times[-1]:
+                    bisect.insort(times, t)
+                else:
+                    times.append(t)
+            pts[t] = vals
+
+    def prune(self, before_ns: int) -> None:
+        times = self.times
+        i = bisect.bisect_left(times, before_ns - self.keep_ns)
+        if i > 1:
+            for t in times[:i - 1]:
+                del self.points[t]
+            del times[:i - 1]
+
+    def at(self, t_ns: int, extrapolate: bool) -> RefSample | None:
+        """Reference at ``t_ns``: exact point, else Taylor from the latest point before it.
+
+        None when there is no point at or before ``t_ns`` or (``extrapolate`` false) when the
+        needed time is beyond the newest point.
+        """
+        exact = self.points.get(t_ns)
+        if exact is not None:
+            return exact
+        times = self.times
+        if not times:
+            return None
+        if t_ns > times[-1] and not extrapolate:
+            return None
+        i = bisect.bisect_right(times, t_ns) - 1
+        if i < 0:
+            return None
+        t0 = times[i]
+        r0, r1, r2, r3 = self.points[t0]
+        h = (t_ns - t0) * 1e-9
+        return (r0 + h * (r1 + h * (r2 / 2.0 + h * r3 / 6.0)),
+                r1 + h * (r2 + h * r3 / 2.0),
+                r2 + h * r3,
+                r3)
+
+    def earliest(self) -> RefSample | None:
+        return self.points[self.times[0]] if self.times else None
+
+
+class ControllerNode(Node):
+    def __init__(self, args: Sequence[str] | None = None, **kwargs: Any) -> None:
+        super().__init__('eha_controller', **kwargs)
+        self.values = declare_schema(self, SECTION, args)
+        self.lockstep = bool(self.get_parameter('use_sim_time').value)
+        self.exit_code = 0
+        self._build()
+        guard_live_changes(self, SECTION, self._apply)
+        self.joint = self.values['joint_name']
+        self.refs = ReferenceBuffer(keep_ns=50 * self.dt_ns)
+        self.pending: deque[tuple[int, float, float, float]] = deque()
+        self.last_stamp: int | None = None
+        self.origin_ns: int | None = 0 if self.lockstep else None
+        self.dropped = 0
+        self.processed = 0
+        self.pub_cmd = self.create_publisher(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
+                                             C.VALVE_COMMAND.qos())
+        self.pub_state = self.create_publisher(C.CONTROLLER_STATE.type, C.CONTROLLER_STATE.name,
+                                               C.CONTROLLER_STATE.qos())
+        self.sub_ref = self.create_subscription(C.REFERENCE.type, C.REFERENCE.name,
+                                                self._on_reference, C.REFERENCE.qos())
+        self.sub_state = self.create_subscription(C.JOINT_STATES.type, C.JOINT_STATES.name,
+                                                  self._on_state, C.JOINT_STATES.qos())
+        self._cmd_msg = C.JointState()
+        self._sig_msg = C.JointState()
+        self._last_u = 0.0
+        cfg = self.ctrl.cfg
+        self.get_logger().info(
+            f'{"lockstep" if self.lockstep else "realtime"}: design {cfg.design}, observer '
+            f'{"on" if cfg.observer else "off"}, delay_comp {cfg.delay_comp}, reference lead '
+            f'{self.lead_ns * 1e-6:g} ms')
+
+    def _build(self) -> None:
+        cfg = P.controller_config(self.values)
+        self.ctrl = Controller(cfg)
+        self.dt_ns = round(1e9 / cfg.rate_hz)
+        self.lead_ns = round(self.ctrl.ref_time(0.0) * 1e9)
+        self.area = cfg.model.A
+        self.d = cfg.model.d
+
+    def _apply(self, changed: dict[str, Any]) -> None:
+        """Live change: new law/gains, keeping the observer state and the last current."""
+        old = self.ctrl
+        self.values.update(changed)
+        self._build()
+        new = self.ctrl
+        new.observer.z, new.observer._primed = old.observer.z, old.observer._primed  # noqa: SLF001
+        new.u_prev, new.mL_hat = old.u_prev, old.mL_hat
+        if len(new.pending) == len(old.pending):
+            new.pending = old.pending
+        self.get_logger().info(f'parameters changed: {changed}')
+
+    # -- inputs -------------------------------------------------------------------------
+    def _on_reference(self, msg: Any) -> None:
+        try:
+            samples = C.read_reference(msg, self.joint)
+        except C.ContractError as exc:
+            self.get_logger().warning(f'bad reference: {exc}', throttle_duration_sec=1.0)
+            return
+        self.refs.add(samples)
+        if self.pending:
+            self._process()
+
+    def _on_state(self, msg: Any) -> None:
+        try:
+            stamp, y1, y2, force = C.read_state(msg, self.joint)
+        except C.ContractError as exc:
+            self.get_logger().warning(f'bad joint_states: {exc}', throttle_duration_sec=1.0)
+            return
+        last = self.pending[-1][0] if self.pending else self.last_stamp
+        if last is not None and stamp <= last:
+            if stamp == self.last_stamp and not self.pending:
+                self.pub_cmd.publish(self._cmd_msg)  # re-published sample: same answer
+            return
+        if self.origin_ns is None:
+            self.origin_ns = stamp
+        self.pending.append((stamp, y1, y2, force))
+        self._process()
+
+    # -- the step -----------------------------------------------------------------------
+    def _process(self) -> None:
+        refs = self.refs
+        while self.pending:
+            stamp, y1, y2, force = self.pending[0]
+            need = stamp + self.lead_ns
+            ref = refs.at(need, extrapolate=not self.lockstep)
+            if ref is None and not self.lockstep:
+                early = refs.earliest()
+                if early is not None and need < refs.times[0]:
+                    ref = early
+            if ref is None:
+                if self.lockstep or len(self.pending) == 1:
+                    self.get_logger().info(
+                        f'waiting for the reference at {need * 1e-9:.4f} s',
+                        throttle_duration_sec=2.0)
+                    return
+                self.pending.popleft()
+                self.dropped += 1
+                self.get_logger().warning(
+                    f'no reference for the sample at {stamp * 1e-9:.4f} s: no command '
+                    f'({self.dropped} dropped)', throttle_duration_sec=1.0)
+                continue
+            self.pending.popleft()
+            self._step(stamp, y1, y2, force, ref)
+        refs.prune(self.last_stamp if self.last_stamp is not None else 0)
+
+    def _step(self, stamp: int, y1: float, y2: float, force: float, ref: RefSample) -> None:
+        k, rem = divmod(stamp - (self.origin_ns or 0), self.dt_ns)
+        t = k * self.ctrl.dt if rem == 0 else (stamp - (self.origin_ns or 0)) * 1e-9
+        y3 = C.pressure_from_force(self.area, force)
+        try:
+            u = self.ctrl.step(t, y1, y2, y3, ref)
+        except (ArithmeticError, ValueError) as exc:  # a diverged state (inf, nan)
+            u = 0.0
+            self.get_logger().error(f'controller step failed at {stamp * 1e-9:.4f} s '
+                                    f'({exc!r}): sending 0 A', throttle_duration_sec=1.0)
+        C.make_command(stamp, self.joint, u, self._cmd_msg)
+        self.pub_cmd.publish(self._cmd_msg)
+        self.last_stamp = stamp
+        self.processed += 1
+        here = self.refs.at(stamp, extrapolate=True) if self.lead_ns else ref
+        x1d = here[0] if here is not None else ref[0]
+        mL_hat = self.ctrl.mL_hat
+        C.make_signals(stamp, C.CONTROLLER_SIGNALS,
+                       [y1 - x1d, x1d, mL_hat, mL_hat * math.sin(self.d * y1),
+                        self.ctrl.out.x3_star, u], self._sig_msg)
+        self.pub_state.publish(self._sig_msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(lambda args: ControllerNode(args=args), args, 'eha_controller')
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,401 @@
+"""``eha_sim`` node: the simulated EHA on the topic contract (``eha_msgs_py.contract``).
+
+A thin wrapper over ``eha_sim.plant.Plant``.  Sample k (state at t_k = epoch + k dt) is
+published on ``joint_states`` (and the noise-free ``sim/ground_truth``) at t_k; the command the
+controller computes from it (``valve_command`` stamped t_k) is applied over [t_{k+1}, t_{k+2})
+(zero-order hold, one sample of delay) — exactly ``eha_control.offline.simulate(..., delay=1)``.
+
+Modes (``use_sim_time``):
+
+* realtime (``use_sim_time: false``): a wall-clock timer at ``rate_hz``.  At tick k the sim
+  publishes the precomputed sample k, latches the newest command (it should be the one for
+  sample k-1; if not it is a *lost command* and the previous current is held), integrates
+  over [t_k, t_{k+1}) and measures sample k+1.  A tick that comes late by whole periods
+  integrates through the missed samples without publishing them (``missed_samples``).
+* lockstep (``use_sim_time: true``): the sim owns ``/clock`` (one tick per sample) and
+  advances over [t_k, t_{k+1}) only once the command for sample k-1 has arrived, so a run is
+  deterministic and goes as fast as the middleware allows.  Start-up handshake: sample 0
+  (and its ``/clock``) is re-published every 0.1 s until its command comes back, so late
+  discovery cannot lose the first messages.
+
+Node-local parameters (besides the schema's ``eha_sim`` section): ``duration`` [s] (stop after
+``round(duration * rate) + 1`` samples, as ``offline.simulate``; 0 = until shut down),
+``summary_file`` (JSON written when the run ends and at exit: rate, lost commands, RTT
+percentiles), ``wait_for_subscribers`` (``sim/ground_truth`` subscriptions to wait for before
+sample 0, e.g. a monitor or recorder).  Loop statistics also go to ``/diagnostics`` at 1 Hz.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from array import array
+from collections.abc import Sequence
+from typing import Any
+
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+
+from eha_control import params as P
+from eha_control.ros_params import Extra, declare_extras, declare_schema, guard_live_changes
+from eha_control.ros_params import run_node
+from eha_msgs_py import contract as C
+from eha_sim.plant import Plant
+
+__all__ = ['RttHistogram', 'SimNode', 'main']
+
+SECTION = 'eha_sim'
+EXTRAS = (
+    Extra('duration', 0.0, 'run length [s]; the sim stops after round(duration*rate)+1 samples '
+          '(0: run until shut down)', 0.0, 1.0e9),
+    Extra('summary_file', '', 'write the run summary (rate, lost commands, RTT) as JSON here '
+          "at the end of the run and at exit ('': do not write)"),
+    Extra('wait_for_subscribers', 0, 'wait for this many sim/ground_truth subscriptions '
+          '(monitor, recorder) before publishing sample 0', 0, 100),
+)
+_HANDSHAKE_PERIOD_S = 0.1
+_SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
+
+
+class RttHistogram:
+    """Round-trip times in 1 us bins up to 100 ms (plus overflow): O(1) memory, percentiles."""
+
+    BIN_NS = 1000
+    BINS = 100_000
+
+    def __init__(self) -> None:
+        self.counts = array('q', bytes(8 * (self.BINS + 1)))
+        self.n = 0
+        self.max_ns = 0
+
+    def add(self, ns: int) -> None:
+        i = ns // self.BIN_NS
+        self.counts[i if i < self.BINS else self.BINS] += 1
+        self.n += 1
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def percentile(self, q: float) -> float | None:
+        """q-quantile [s] (upper edge of its bin), None without samples."""
+        if self.n == 0:
+            return None
+        target = q * self.n
+        acc = 0
+        for i, c in enumerate(self.counts):
+            acc += c
+            if acc >= target and c:
+                return min((i + 1) * self.BIN_NS, self.max_ns) * 1e-9
+        return self.max_ns * 1e-9
+
+
+class SimNode(Node):
+    def __init__(self, args: Sequence[str] | None = None, **kwargs: Any) -> None:
+        super().__init__('eha_sim', **kwargs)
+        self.values = declare_schema(self, SECTION, args, EXTRAS)
+        self.extra = declare_extras(self, EXTRAS, args)
+        self.lockstep = bool(self.get_parameter('use_sim_time').value)
+        self.finished = False
+        self.exit_code = 0
+        v = self.values
+        self.joint = v['joint_name']
+        self.cfg = P.plant_config(v)
+        self.plant = Plant(self.cfg)
+        self.dt_ns = round(1e9 / v['rate_hz'])
+        duration = self.extra['duration']
+        self.n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
+        guard_live_changes(self, SECTION, self._apply)
+
+        self.pub_state = self.create_publisher(C.JOINT_STATES.type, C.JOINT_STATES.name,
+                                               C.JOINT_STATES.qos())
+        self.pub_truth = self.create_publisher(C.GROUND_TRUTH.type, C.GROUND_TRUTH.name,
+                                               C.GROUND_TRUTH.qos())
+        self.pub_diag = self.create_publisher(C.DIAGNOSTICS.type, C.DIAGNOSTICS.name,
+                                              C.DIAGNOSTICS.qos())
+        self.pub_clock = (self.create_publisher(C.CLOCK.type, C.CLOCK.name, C.CLOCK.qos())
+                          if self.lockstep else None)
+        self.sub_cmd = self.create_subscription(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
+                                                self._on_command, C.VALVE_COMMAND.qos())
+        self._state_msg = C.JointState()
+        self._truth_msg = C.JointState()
+        self._clock_msg = C.Clock()
+
+        # run state
+        self.epoch_ns = 0
+        self.k = -1  #: index of the last published sample
+        self._x = self.plant.x  #: true state of sample k + 1 (precomputed)
+        self._y = self.plant.measure()  #: its measurement
+        self._held = 0.0  #: current applied over the interval being integrated
+        self._cmds: dict[int, float] = {}  #: lockstep: received commands by sample index
+        self._latest: tuple[int, float] | None = None  #: realtime: newest (index, current)
+        self._pub_ns = array('q', bytes(8 * 1024))  #: monotonic publish time by k % 1024
+        self.rtt = RttHistogram()
+        self.lost_commands = 0
+        self.published = 0  #: joint_states messages sent (re-publications included)
+        self.missed_samples = 0
+        self.late_commands = 0
+        self.closed_at: int | None = None  #: first sample whose command came back
+        self.started = False
+        self.handshake = self.lockstep
+        self._t_first_ns = 0  #: monotonic time of sample 0 (after the handshake)
+        self._t_last_ns = 0
+        self._summary_written = False
+
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._wait_timer = self.create_timer(0.05, self._check_start, clock=steady)
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self._hs_timer = None
+        self._tick_timer = None
+        self._ready_since: float | None = None
+        mode = 'lockstep' if self.lockstep else 'realtime'
+        self.get_logger().info(
+            f'{mode} at {v["rate_hz"]:g} Hz, load case {v["load_case"]}, noise '
+            f'{"on" if v["noise"] else "off"} (seed {v["seed"]}), '
+            f'{self.plant.substeps} substeps/sample, '
+            f'{"until shut down" if not self.n_samples else f"{self.n_samples} samples"}')
+
+    # -- parameters ---------------------------------------------------------------------
+    def _apply(self, changed: dict[str, Any]) -> None:
+        """Live change: rebuild the plant config, keep the state (and the noise stream)."""
+        self.values.update(changed)
+        cfg = P.plant_config(self.values)
+        plant = Plant(cfg)
+        plant.x, plant.k = self.plant.x, self.plant.k
+        if cfg.noise == self.cfg.noise:
+            plant.noise = self.plant.noise
+        self.cfg, self.plant = cfg, plant
+        self.get_logger().info(f'parameters changed: {changed}')
+
+    # -- start-up -----------------------------------------------------------------------
+    def _check_start(self) -> None:
+        need = self.extra['wait_for_subscribers']
+        ready = (self.pub_state.get_subscription_count() >= 1
+                 and self.pub_truth.get_subscription_count() >= need)
+        if not self.lockstep:
+            ready = ready and self.sub_cmd.get_publisher_count() >= 1
+        now = time.monotonic()
+        if not ready:
+            self._ready_since = None
+            return
+        if self._ready_since is None:
+            self._ready_since = now
+        if not self.lockstep and now - self._ready_since < _SETTLE_S:
+            return
+        self._wait_timer.cancel()  # (destroying a timer inside its own callback upsets
+        # the EventsExecutor's timer bookkeeping in rclpy 7.1.6)
+        self.started = True
+        if self.lockstep:
+            self.epoch_ns = 0
+            self._publish_next()
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self._hs_timer = self.create_timer(_HANDSHAKE_PERIOD_S, self._republish_first,
+                                               clock=steady)
+        else:
+            self.epoch_ns = self.get_clock().now().nanoseconds
+            self._publish_next()
+            self._latch_and_integrate()
+            self._tick_timer = self.create_timer(self.dt_ns * 1e-9, self._on_tick)
+
+    def _republish_first(self) -> None:
+        if not self.handshake:
+            return
+        self.get_logger().info('waiting for the command for sample 0 (handshake)',
+                               throttle_duration_sec=2.0)
+        self._publish(0, self._x_pub, self._y_pub)
+
+    # -- the loop -----------------------------------------------------------------------
+    def _publish(self, k: int, x: tuple[float, float, float], y: tuple[float, float, float]
+                 ) -> None:
+        stamp = self.epoch_ns + k * self.dt_ns
+        if self.pub_clock is not None:
+            self._clock_msg.clock = C.ns_to_time(stamp)
+            self.pub_clock.publish(self._clock_msg)
+        t = k * self.plant.dt
+        a = self.cfg.params.A
+        C.make_state(stamp, self.joint, y[0], y[1], C.force_from_pressure(a, y[2]),
+                     self._state_msg)
+        self._pub_ns[k & 1023] = time.monotonic_ns()
+        self.pub_state.publish(self._state_msg)
+        self.published += 1
+        mL = self.cfg.load.amplitude(t)
+        C.make_signals(stamp, C.GROUND_TRUTH_SIGNALS,
+                       [x[0], x[1], x[2], mL, self.plant.tau_l(t, x[0])], self._truth_msg)
+        self.pub_truth.publish(self._truth_msg)
+
+    def _publish_next(self) -> None:
+        """Publish the precomputed sample ``k + 1`` and make it the current one."""
+        k = self.k + 1
+        self._x_pub, self._y_pub = self._x, self._y
+        self._publish(k, self._x, self._y)
+        self.k = k
+        now = time.monotonic_ns()
+        if k == 0:
+            self._t_first_ns = now
+        self._t_last_ns = now
+        if self.n_samples and k >= self.n_samples - 1:
+            self._finish()
+
+    def _integrate(self, u: float) -> None:
+        """Integrate over [t_k, t_{k+1}) with ``u`` held and measure sample k + 1."""
+        self._held = u
+        self._x = self.plant.advance(u)
+        self._y = self.plant.measure()
+        x = self._x
+        if not (abs(x[0]) < 1.0 and abs(x[2]) < 10.0 * self.cfg.params.Ps):
+            self.get_logger().warning(f'plant state out of range at t = {self.plant.t:.4f} s: '
+                                      f'x = {x}', throttle_duration_sec=1.0)
+
+    def _on_tick(self) -> None:
+        if self.finished or self.done:
+            return
+        now = self.get_clock().now().nanoseconds
+        due = (now - self.epoch_ns) // self.dt_ns
+        if due <= self.k:
+            return
+        while due > self.k + 1:  # late by whole periods: sample k + 1 is never published
+            self.k += 1
+            self.missed_samples += 1
+            self._latch_and_integrate()
+            self.get_logger().warning(f'late tick: skipped sample {self.k}',
+                                      throttle_duration_sec=1.0)
+        self._publish_next()
+        if not self.done:
+            self._latch_and_integrate()
+
+    def _latch_and_integrate(self) -> None:
+        """Realtime, right after sample k: hold the command for k - 1 over [t_k, t_k+1)."""
+        self._latch(self.k)
+        self._integrate(self._held)
+
+    def _latch(self, k: int) -> None:
+        """Realtime: the command for sample k - 1 should be the newest one received."""
+        if k == 0:
+            self._held = 0.0
+            return
+        latest = self._latest
+        if latest is not None and latest[0] == k - 1:
+            self._held = latest[1]
+        elif self.closed_at is not None:
+            self.lost_commands += 1
+            self.get_logger().warning(
+                f'no command for sample {k - 1} at t_{k}: holding {self._held:.6g} A '
+                f'({self.lost_commands} lost)', throttle_duration_sec=1.0)
+
+    @property
+    def done(self) -> bool:
+        return bool(self.n_samples) and self.k >= self.n_samples - 1
+
+    def _on_command(self, msg: Any) -> None:
+        now = time.monotonic_ns()
+        try:
+            stamp, u = C.read_command(msg, self.joint)
+        except C.ContractError as exc:
+            self.get_logger().warning(f'bad valve_command: {exc}', throttle_duration_sec=1.0)
+            return
+        j, rem = divmod(stamp - self.epoch_ns, self.dt_ns)
+        if rem or j < 0 or j > self.k:
+            self.get_logger().warning(f'valve_command stamp {stamp} ns is not a published '
+                                      'sample', throttle_duration_sec=1.0)
+            return
+        if self.lockstep and (j in self._cmds or j < self.k - 1):
+            return  # a reply to a re-published (handshake) sample
+        if self.k - j < 1024:
+            self.rtt.add(now - self._pub_ns[j & 1023])
+        if self.closed_at is None:
+            self.closed_at = j
+        if self.lockstep:
+            self._cmds[j] = u
+            if self.handshake and j == 0:
+                self.handshake = False
+                if self._hs_timer is not None:
+                    self._hs_timer.cancel()
+                self._t_first_ns = time.monotonic_ns()
+            self._advance_lockstep()
+        else:
+            if j < self.k - 1:
+                self.late_commands += 1
+            if self._latest is None or j > self._latest[0]:
+                self._latest = (j, u)
+
+    def _advance_lockstep(self) -> None:
+        if self.handshake:
+            return
+        while not self.done and not self.finished:
+            need = self.k - 1
+            if need >= 0:
+                u = self._cmds.pop(need, None)
+                if u is None:
+                    return
+            else:
+                u = 0.0
+            self._integrate(u)
+            self._publish_next()
+
+    # -- reporting ----------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        samples = self.k + 1 - self.missed_samples  # published once each
+        wall = (self._t_last_ns - self._t_first_ns) * 1e-9
+        return {
+            'mode': 'lockstep' if self.lockstep else 'realtime',
+            'samples': samples,
+            'last_sample': self.k,
+            'wall_s': wall,
+            'rate_hz': (samples - 1) / wall if samples > 1 and wall > 0 else None,
+            'lost_commands': self.lost_commands,
+            'late_commands': self.late_commands,
+            'missed_samples': self.missed_samples,
+            'commands_received': self.rtt.n,
+            'rtt_p50_s': self.rtt.percentile(0.50),
+            'rtt_p99_s': self.rtt.percentile(0.99),
+            'rtt_max_s': self.rtt.max_ns * 1e-9 if self.rtt.n else None,
+            'loop_closed_at_sample': self.closed_at,
+            'done': self.done,
+        }
+
+    def _write_summary(self) -> None:
+        path = self.extra['summary_file']
+        if not path:
+            return
+        tmp = f'{path}.tmp{os.getpid()}'
+        with open(tmp, 'w', encoding='utf-8') as f:
+            json.dump(self.summary(), f, indent=1)
+        os.replace(tmp, path)
+
+    def _finish(self) -> None:
+        s = self.summary()
+        self.get_logger().info(
+            f'run complete: {s["samples"]} samples in {s["wall_s"]:.3f} s '
+            f'({s["rate_hz"] or 0:.1f} samples/s), {self.lost_commands} lost commands, '
+            f'RTT p50 {1e6 * (s["rtt_p50_s"] or 0):.0f} us, p99 '
+            f'{1e6 * (s["rtt_p99_s"] or 0):.0f} us')
+        if self._tick_timer is not None:
+            self._tick_timer.cancel()
+        self._write_summary()
+        self._summary_written = True
+        self._publish_diagnostics()
+
+    def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+        s = self.summary()
+        st = DiagnosticStatus(name=f'{self.get_name()}: loop', hardware_id='eha_sim')
+        st.level = DiagnosticStatus.OK if (self.started and not self.lost_commands) else (
+            DiagnosticStatus.WARN)
+        st.message = 'done' if s['done'] else ('running' if self.started else 'waiting')
+        st.values = [KeyValue(key=k, value=str(val)) for k, val in s.items()]
+        arr = C.DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(arr)
+
+    def close(self) -> None:
+        if self.started and not self._summary_written:
+            self._write_summary()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(lambda args: SimNode(args=args), args, 'eha_sim')
+
+
+if __name__ == '__main__':
+    sys.exit(main())
