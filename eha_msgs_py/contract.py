@@ -115,6 +115,12 @@ GROUND_TRUTH_SIGNALS: tuple[tuple[str, str], ...] = (
     ('tau_L', 'N'),
 )
 
+#: History depth of the observation-only topics (``controller_state``, ``sim/ground_truth``):
+#: deep, so a monitor or recorder that falls behind for a moment (1 s at 1 kHz) catches up
+#: through reliable re-sends instead of losing samples.  The control topics stay shallow: a
+#: stale state or command is worse than none.
+OBSERVATION_DEPTH = 1000
+
 JOINT_STATES = Topic(
     'joint_states', JointState, 'plant (sim or driver)',
     'name=[joint]; position=[x1 m]; velocity=[x2 m/s]; effort=[A*x3 N, hydraulic force]; '
@@ -140,11 +146,13 @@ CONTROLLER_STATE = Topic(
     'controller_state', JointState, 'controller',
     'name=[' + ', '.join(n for n, _ in CONTROLLER_SIGNALS) + ']; position[i] = value in '
     + ', '.join(u for _, u in CONTROLLER_SIGNALS) + '; stamp = state sample time',
+    depth=OBSERVATION_DEPTH,
 )
 GROUND_TRUTH = Topic(
     'sim/ground_truth', JointState, 'sim only',
     'name=[' + ', '.join(n for n, _ in GROUND_TRUTH_SIGNALS) + ']; position[i] = noise-free '
     'value in ' + ', '.join(u for _, u in GROUND_TRUTH_SIGNALS) + '; stamp = sample time',
+    depth=OBSERVATION_DEPTH,
 )
 ESTOP = Topic(
     'estop', Bool, 'operator',
