@@ -1,0 +1,448 @@
+"""``eha run`` — one-command bring-up of the sim, controller and reference nodes.
+
+Starts every node as its own process, the way ``ros2 run`` would (the console script if it
+is on PATH, else ``python -m <module>``), with
+``--ros-args --params-file FILE -p <node>:<param>:=<value> ...`` (node-qualified, so a
+``--set`` beats the file's section), watches the run with an in-process monitor node
+(``sim/ground_truth`` + ``controller_state``), prints progress on stderr, stops the nodes at
+the end (SIGINT, then SIGTERM, then SIGKILL) and prints the metrics (``--json``: the same
+keys as ``eha sim --json`` plus ``rate_hz``, ``lost_commands``, ``rtt_p50_s``, ``rtt_p99_s``,
+measured at the sim node and read from its summary file).
+
+The processes are a list of ``ProcessSpec`` (``process_specs``): adding a fourth one (the
+recorder) is one more entry.  Exit codes: 0 run complete and every node exited cleanly; 1 a
+node failed, or the run did not complete; 2 bad usage or bad parameters; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from eha_control import params as P
+
+__all__ = ['Monitor', 'ProcessSpec', 'build_parser', 'choose_domain_id', 'main',
+           'process_specs', 'ros_arg']
+
+_STOP_SIGNALS = ((signal.SIGINT, 10.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0))
+
+
+@dataclass
+class ProcessSpec:
+    """One process of the bring-up."""
+
+    name: str  #: ROS node name (and params-file section)
+    executable: str  #: console script (``ros2 run eha_joint <executable>``)
+    module: str  #: ``python -m`` fallback
+    ros_args: list[str] = field(default_factory=list)  #: after ``--params-file FILE``
+    subscribes_ground_truth: bool = False  #: the sim waits for it before sample 0
+
+    def command(self, params_file: Path) -> list[str]:
+        exe = shutil.which(self.executable)
+        head = [exe] if exe else [sys.executable, '-m', self.module]
+        return [*head, '--ros-args', '--params-file', str(params_file), *self.ros_args]
+
+
+def ros_arg(node: str, name: str, value: Any) -> list[str]:
+    """``-p node:name:=value`` with the value written so rcl reads back its type."""
+    if isinstance(value, bool):
+        text = 'true' if value else 'false'
+    elif isinstance(value, float):
+        text = repr(value)
+        if 'e' not in text and '.' not in text and 'n' not in text:
+            text += '.0'
+    else:
+        text = str(value)
+    return ['-p', f'{node}:{name}:={text}']
+
+
+def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, duration: float,
+                  summary_file: Path, monitors: int = 1) -> list[ProcessSpec]:
+    """The node processes; ``overrides`` are the values given on the command line."""
+    specs = [
+        ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node'),
+        ProcessSpec('eha_controller', 'eha_controller_node', 'eha_control.controller_node'),
+        ProcessSpec('eha_reference', 'eha_reference_node', 'eha_control.reference_node'),
+    ]
+    watchers = monitors + sum(s.subscribes_ground_truth for s in specs)
+    for s in specs:
+        s.ros_args += ros_arg(s.name, 'use_sim_time', lockstep)
+        for name, value in sorted(overrides.get(s.name, {}).items()):
+            s.ros_args += ros_arg(s.name, name, value)
+    sim = specs[0]
+    sim.ros_args += ros_arg('eha_sim', 'duration', float(duration))
+    sim.ros_args += ros_arg('eha_sim', 'summary_file', str(summary_file))
+    sim.ros_args += ros_arg('eha_sim', 'wait_for_subscribers', watchers)
+    return specs
+
+
+def _bound_udp_ports() -> set[int]:
+    ports: set[int] = set()
+    for f in ('/proc/net/udp', '/proc/net/udp6'):
+        try:
+            lines = Path(f).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            parts = line.split()
+            if len(parts) > 1 and ':' in parts[1]:
+                ports.add(int(parts[1].rsplit(':', 1)[1], 16))
+    return ports
+
+
+def choose_domain_id() -> int:
+    """A ROS_DOMAIN_ID whose DDS discovery/user ports nobody has bound here (1-100)."""
+    bound = _bound_udp_ports()
+    start = os.getpid() % 100
+    for i in range(100):
+        d = 1 + (start + i) % 100
+        base = 7400 + 250 * d
+        if not any(p in bound for p in range(base, base + 250)):
+            return d
+    return 1 + start
+
+
+class Monitor:
+    """In-process listener: joins ``sim/ground_truth`` and ``controller_state`` by stamp."""
+
+    def __init__(self, domain: int, rate_hz: float) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.experimental import EventsExecutor
+        from rclpy.qos import QoSProfile
+        from rclpy.signals import SignalHandlerOptions
+
+        from eha_msgs_py import contract as C
+
+        self.C = C
+        self.dt_ns = round(1e9 / rate_hz)
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node('eha_run_monitor', context=self.context)
+        self.lock = threading.Lock()
+        self.truth: dict[int, tuple[float, float]] = {}  #: stamp -> (x1, mL), unjoined
+        self.ctrl: dict[int, tuple[float, float, float]] = {}  #: stamp -> (x1d, u, mL_hat)
+        self.rows: list[tuple[int, float, float, float, float, float]] = []
+        self.truth_count = 0
+        self.first_stamp: int | None = None
+        self.sum_sq = 0.0
+        self.n_sq = 0
+        for topic, cb in ((C.GROUND_TRUTH, self._on_truth),
+                          (C.CONTROLLER_STATE, self._on_ctrl)):
+            q = topic.qos()
+            qos = QoSProfile(history=q.history, depth=1000, reliability=q.reliability,
+                             durability=q.durability)
+            self.node.create_subscription(topic.type, topic.name, cb, qos)
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, name='eha-run-monitor', daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def _join(self, stamp: int, x1: float, mL: float, x1d: float, u: float, mL_hat: float
+              ) -> None:
+        if self.first_stamp is None:
+            self.first_stamp = stamp
+        self.rows.append((stamp, x1, x1d, u, mL, mL_hat))
+        if (stamp - self.first_stamp) >= 0.1e9:
+            e = x1 - x1d
+            self.sum_sq += e * e
+            self.n_sq += 1
+
+    def _on_truth(self, msg: Any) -> None:
+        stamp = self.C.time_to_ns(msg.header.stamp)
+        x1, mL = msg.position[0], msg.position[3]
+        with self.lock:
+            self.truth_count += 1
+            c = self.ctrl.pop(stamp, None)
+            if c is None:
+                self.truth[stamp] = (x1, mL)
+            else:
+                self._join(stamp, x1, mL, *c)
+
+    def _on_ctrl(self, msg: Any) -> None:
+        stamp = self.C.time_to_ns(msg.header.stamp)
+        p = msg.position  # e1, x1d, mL_hat, tau_L_hat, x3_star, u
+        with self.lock:
+            t = self.truth.pop(stamp, None)
+            if t is None:
+                self.ctrl[stamp] = (p[1], p[5], p[2])
+            else:
+                self._join(stamp, t[0], t[1], p[1], p[5], p[2])
+
+    def progress(self) -> tuple[int, float | None]:
+        with self.lock:
+            rms = math.sqrt(self.sum_sq / self.n_sq) if self.n_sq else None
+            return self.truth_count, rms
+
+    def arrays(self) -> dict[str, Any]:
+        import numpy as np
+
+        with self.lock:
+            rows = sorted(set(self.rows))
+        if not rows:
+            return {}
+        a = np.array(rows, dtype=float)
+        s0 = rows[0][0]
+        k = np.array([round((r[0] - s0) / self.dt_ns) for r in rows])
+        return {'k': k, 'x1': a[:, 1], 'x1d': a[:, 2], 'u': a[:, 3], 'mL': a[:, 4],
+                'mL_hat': a[:, 5]}
+
+    def close(self) -> None:
+        import rclpy
+
+        self._stop = True
+        self.thread.join(5.0)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog='eha run', description='start the sim, controller and reference nodes, run, '
+        'stop them, print metrics')
+    ap.add_argument('--params', metavar='FILE', help='ROS 2 params file for every node '
+                    '(default: the packaged config/eha.yaml)')
+    ap.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime',
+                    help='realtime: wall clock at rate_hz; lockstep: the sim owns /clock and '
+                    'waits for every command (deterministic, as fast as DDS allows)')
+    ap.add_argument('--case', type=int, choices=(1, 2), help='load case (eha_sim.load_case)')
+    ap.add_argument('--duration', type=float, default=5.0, metavar='S',
+                    help='simulated seconds (default 5)')
+    ap.add_argument('--seed', type=int, help='sensor noise seed (eha_sim.seed)')
+    ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
+                    help='override a parameter (repeatable), e.g. eha_controller.K1=100.0')
+    ap.add_argument('--json', action='store_true', help='print the metrics as JSON on stdout')
+    ap.add_argument('--timeout', type=float, metavar='S', help='give up after S wall seconds '
+                    '(default: realtime duration + 60, lockstep 30 + 10 x duration)')
+    ap.add_argument('--log-dir', metavar='DIR', help='keep node logs here (default: a '
+                    'temporary directory, removed after a clean run)')
+    ap.add_argument('--verbose', '-v', action='store_true',
+                    help="show the nodes' log output on stderr as it comes")
+    return ap
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def _stop(procs: dict[str, subprocess.Popen[bytes]]) -> None:
+    for sig, wait in _STOP_SIGNALS:
+        alive = [p for p in procs.values() if p.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + wait
+        while time.monotonic() < end and any(p.poll() is None for p in alive):
+            time.sleep(0.05)
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    try:
+        text = path.read_text(encoding='utf-8', errors='replace').splitlines()
+    except OSError:
+        return ''
+    return '\n'.join(text[-lines:])
+
+
+def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
+    opts = build_parser().parse_args(argv)
+    err = sys.stderr
+    try:
+        params_file = Path(opts.params) if opts.params else P.config_path('eha.yaml')
+        values = P.load_params(params_file)
+        overrides: dict[str, dict[str, Any]] = {n: {} for n in P.NODES}
+        sets = list(opts.set)
+        if opts.case is not None:
+            sets.insert(0, f'eha_sim.load_case={opts.case}')
+        if opts.seed is not None:
+            sets.insert(0, f'eha_sim.seed={opts.seed}')
+        for s in sets:
+            P.parse_override(s, values)
+            key = s.split('=', 1)[0]
+            node, name = key.split('.', 1)
+            overrides[node][name] = values[node][name]
+    except P.ParamError as exc:
+        print(f'eha run: {exc}', file=err)
+        return 2
+    if not (opts.duration > 0 and math.isfinite(opts.duration)):
+        print(f'eha run: --duration must be > 0 s, got {opts.duration}', file=err)
+        return 2
+    rate = values['eha_sim']['rate_hz']
+    if abs(rate - values['eha_controller']['rate_hz']) > 1e-9 * rate:
+        print('eha run: eha_sim.rate_hz and eha_controller.rate_hz differ', file=err)
+        return 2
+    lockstep = opts.mode == 'lockstep'
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if not os.environ.get('ROS_DOMAIN_ID'):
+        os.environ['ROS_DOMAIN_ID'] = str(choose_domain_id())
+    domain = int(os.environ['ROS_DOMAIN_ID'])
+    keep_logs = opts.log_dir is not None
+    log_dir = Path(opts.log_dir) if keep_logs else Path(tempfile.mkdtemp(prefix='eha_run_'))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    summary_file = log_dir / 'sim_summary.json'
+    summary_file.unlink(missing_ok=True)
+    specs = process_specs(overrides, lockstep=lockstep, duration=opts.duration,
+                          summary_file=summary_file)
+    timeout = opts.timeout or (opts.duration + 60.0 if not lockstep
+                               else 30.0 + 10.0 * opts.duration)
+    print(f'eha run: {opts.mode}, {opts.duration:g} s, params {params_file}, '
+          f'ROS_DOMAIN_ID={domain}, logs {log_dir}', file=err)
+
+    monitor = Monitor(domain, rate)
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs: dict[str, Any] = {}
+    cpu: dict[str, float | None] = {}
+    status = 'incomplete'
+    t_start = time.monotonic()
+    try:
+        for s in specs:
+            cmd = s.command(params_file)
+            out: Any
+            if opts.verbose:
+                out = None
+            else:
+                out = logs[s.name] = (log_dir / f'{s.name}.log').open('wb')
+            procs[s.name] = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT
+                                             if out is not None else None,
+                                             start_new_session=True)
+        n_expected = int(round(opts.duration * rate)) + 1
+        last_print = t_start
+        last_count = 0
+        last_progress = t_start
+        while True:
+            time.sleep(0.1)
+            now = time.monotonic()
+            dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
+            if dead:
+                status = 'node failed'
+                for n, rc in dead.items():
+                    print(f'eha run: {n} exited with code {rc}', file=err)
+                break
+            if summary_file.exists():
+                # the sim is done; give the monitor a moment for the last messages
+                end = now + 2.0
+                while time.monotonic() < end and monitor.progress()[0] < n_expected:
+                    time.sleep(0.05)
+                time.sleep(0.2)
+                status = 'complete'
+                break
+            count, rms = monitor.progress()
+            if count > last_count:
+                last_progress = now
+            if now - last_print >= 1.0:
+                rate_now = (count - last_count) / (now - last_print)
+                rms_text = f'{rms * 1e3:.3f} mm' if rms is not None else '-'
+                print(f'eha run: {now - t_start:6.1f} s wall, t = {count / rate:7.3f} s, '
+                      f'RMS e1 {rms_text}, {rate_now:7.1f} samples/s', file=err)
+                last_print, last_count = now, count
+            if now - t_start > timeout:
+                status = 'timeout'
+                print(f'eha run: timed out after {timeout:g} s', file=err)
+                break
+            if count and now - last_progress > 15.0:
+                status = 'stalled'
+                print('eha run: no samples for 15 s: the loop stalled', file=err)
+                break
+    except KeyboardInterrupt:
+        status = 'interrupted'
+        print('eha run: interrupted, stopping the nodes', file=err)
+    finally:
+        for n, p in procs.items():
+            cpu[n] = _cpu_s(p.pid)
+        wall = time.monotonic() - t_start
+        _stop(procs)
+        for f in logs.values():
+            f.close()
+        monitor.close()
+
+    codes = {n: p.returncode for n, p in procs.items()}
+    failed = {n: c for n, c in codes.items() if c != 0}
+    for n in failed:
+        print(f'eha run: {n} exited with code {codes[n]}; its log ends with:\n'
+              f'{_tail(log_dir / f"{n}.log")}', file=err)
+    result = _metrics(monitor, values, opts.duration, rate, summary_file)
+    result['mode'] = opts.mode
+    result['status'] = status
+    result['cpu_percent'] = {n: (100.0 * c / wall if c is not None and wall > 0 else None)
+                             for n, c in cpu.items()}
+    result['exit_codes'] = codes
+    if opts.json:
+        print(json.dumps(result, indent=1))
+    rms = result.get('rms_e1_m')
+    print(f'eha run: {status}: {result.get("samples", 0)} samples, RMS e1 '
+          f'{"-" if rms is None else f"{rms * 1e3:.4f} mm"}, rate '
+          f'{result.get("rate_hz") or 0:.1f} samples/s, lost commands '
+          f'{result.get("lost_commands")}, RTT p50/p99 '
+          f'{_us(result.get("rtt_p50_s"))}/{_us(result.get("rtt_p99_s"))} us', file=err)
+    if status == 'complete' and not failed and not keep_logs:
+        shutil.rmtree(log_dir, ignore_errors=True)
+    if failed or status in ('node failed', 'timeout', 'stalled', 'incomplete'):
+        return 1
+    if status == 'interrupted':
+        return 130
+    return 0
+
+
+def _us(v: Any) -> str:
+    return '-' if v is None else f'{v * 1e6:.0f}'
+
+
+def _metrics(monitor: Monitor, values: dict[str, dict[str, Any]], duration: float,
+             rate: float, summary_file: Path) -> dict[str, Any]:
+    import numpy as np
+
+    from eha_control.metrics import compute_metrics
+
+    a = monitor.arrays()
+    out: dict[str, Any] = {}
+    if a:
+        t = a['k'] * (1.0 / rate)
+        diverged = not bool(np.all(np.isfinite(a['x1'])) and np.all(np.abs(a['x1']) < 1.0))
+        out = compute_metrics(
+            t=t, x1=a['x1'], x1d=a['x1d'], u=a['u'], mL=a['mL'], mL_hat=a['mL_hat'],
+            i_max=min(values['eha_controller']['i_max'], values['eha_sim']['i_max']),
+            position_limit=values['eha_sim']['position_range'] / 2.0,
+            diverged=diverged, duration=duration)
+        out['monitor_missing'] = int(a['k'][-1] + 1 - len(a['k']))
+    else:
+        out = {'samples': 0, 'stable': False}
+    try:
+        summary = json.loads(summary_file.read_text(encoding='utf-8'))
+    except (OSError, ValueError):
+        summary = {}
+    for key in ('rate_hz', 'lost_commands', 'rtt_p50_s', 'rtt_p99_s', 'rtt_max_s',
+                'missed_samples', 'late_commands'):
+        out[key] = summary.get(key)
+    out['sim_samples'] = summary.get('samples')
+    return out
+
+
+if __name__ == '__main__':  # pragma: no cover
+    sys.exit(main())
