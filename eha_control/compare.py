@@ -47,8 +47,8 @@ RIPPLE_WINDOW_S = 0.01  #: centred moving-average window of the ripple figures [
 #: (key, header, scale to the printed unit, printed unit)
 METRICS: tuple[tuple[str, str, float, str], ...] = (
     ('rms_e1_m', 'RMS e1', 1e6, 'um'),
-    ('max_abs_e1_m', 'max |e1|', 1e6, 'um'),
-    ('peak_abs_u_A', 'peak |u|', 1e3, 'mA'),
+    ('max_abs_e1_m', 'max abs e1', 1e6, 'um'),
+    ('peak_abs_u_A', 'peak abs u', 1e3, 'mA'),
     ('rms_u_A', 'RMS u', 1e3, 'mA'),
     ('u_ripple_A', 'u ripple', 1e3, 'mA'),
     ('p_ripple_Pa', 'p ripple', 1e-3, 'kPa'),
