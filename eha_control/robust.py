@@ -186,6 +186,67 @@ def _divide(p: EHAParams, bracket: np.ndarray, root: np.ndarray) -> np.ndarray:
     return np.where(ok, bracket / (p.valve_gain * np.where(ok, root, 1.0)), 0.0)
 
 
+class _VecFlow:
+    """``flow_adapt.FlowGainEstimator.update``/``hold`` over N runs (arrays of shape (N,)).
+
+    Written operation for operation from the scalar estimator; its derived constants
+    (forgetting, leakage, filter pole, regressor scale) are taken from a scalar instance.
+    """
+
+    def __init__(self, cfg: ControllerConfig, n: int) -> None:
+        from eha_control import flow_adapt as fa
+
+        est = fa.FlowGainEstimator(cfg.model, cfg.dt, cfg.flow_adapt_rate, cfg.flow_adapt_filter,
+                                   cfg.flow_adapt_leak, cfg.i_max)
+        self.fa, self.p, self.dt = fa, cfg.model, cfg.dt
+        self.lam, self.sigma, self.decay, self.scale = est.lam, est.sigma, est.decay, est.scale
+        z = np.zeros(n)
+        self.theta = np.ones(n)
+        self.c, self.Y, self.Phi = z.copy(), z.copy(), z.copy()
+        self.P11, self.P12, self.P22 = np.full(n, fa.P_MAX), z.copy(), np.full(n, fa.P_MAX)
+        self.x2p, self.x3p, self.u_hold = z.copy(), z.copy(), z.copy()
+        self._primed = False
+
+    def update(self, y2: np.ndarray, y3: np.ndarray) -> np.ndarray:
+        fa = self.fa
+        if self._primed:
+            p, dt = self.p, self.dt
+            x3a = 0.5 * (self.x3p + y3)
+            lhs = (y3 - self.x3p) + dt * (p.beta * x3a + p.alpha * 0.5 * (self.x2p + y2))
+            u = self.u_hold
+            arg = p.Ps - np.where(u >= 0.0, x3a, -x3a)
+            q = np.where(arg > 0.0, dt * p.valve_gain * np.sqrt(np.maximum(arg, 0.0)) * u, 0.0)
+            self.Y = self.decay * self.Y + lhs
+            phi_prev = self.Phi
+            self.Phi = self.decay * self.Phi + q
+            f1 = self.Phi / self.scale
+            f2 = (self.Phi - phi_prev) / self.scale * fa.G_SCALE
+            y = self.Y / self.scale
+            p11, p12, p22 = self.P11, self.P12, self.P22
+            a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
+            den = 1.0 + f1 * a1 + f2 * a2
+            k1, k2 = a1 / den, a2 / den
+            e = y - self.theta * f1 - self.c * f2
+            ex = f1 * f1 + f2 * f2
+            w_rest = fa.PHI0_SQ / (ex + fa.PHI0_SQ)
+            th = self.theta + k1 * e - self.sigma * (self.theta - 1.0) * w_rest
+            cc = self.c + k2 * e - self.sigma * self.c * w_rest
+            g = (1.0 + self.lam * (1.0 - w_rest)) * (1.0 - self.sigma * w_rest)
+            self.P11 = np.minimum(fa.P_MAX, (p11 - k1 * a1) * g)
+            self.P12 = (p12 - k1 * a2) * g
+            self.P22 = np.minimum(fa.P_MAX, (p22 - k2 * a2) * g)
+            lim = 0.99 * np.sqrt(self.P11 * self.P22)
+            self.P12 = np.clip(self.P12, -lim, lim)
+            self.theta = np.clip(th, fa.THETA_MIN, fa.THETA_MAX)
+            self.c = np.clip(cc, -fa.C_MAX, fa.C_MAX)
+        self.x2p, self.x3p = y2, y3
+        self._primed = True
+        return self.theta
+
+    def hold(self, u: np.ndarray) -> None:
+        self.u_hold = u
+
+
 class _VecController:
     """``controller.Controller.step`` over N runs sharing one configuration."""
 
@@ -209,6 +270,9 @@ class _VecController:
         self.u_prev = np.zeros(n)
         self.mL_hat = np.full(n, float(cfg.mL_init))
         self.pending: deque[np.ndarray] = deque(np.zeros(n) for _ in range(cfg.delay_comp))
+        #: flow_adapt: flow_adapt.FlowGainEstimator over the runs
+        self.flow = _VecFlow(cfg, n) if getattr(cfg, 'flow_adapt', False) else None
+        self.theta_hat = np.ones(n)
 
     def ref_time(self, t: float) -> float:
         return t + self.cfg.delay_comp * self.dt + self.cfg.lead_s
@@ -224,6 +288,8 @@ class _VecController:
 
         for u in self.pending:
             s = np.where(u < 0.0, -1.0, 1.0)
+            if self.flow is not None:
+                u = self.theta_hat * u
             x1, x2, x3 = self._predictor.step(x1, x2, x3, u, s, tau, tau)
         return (x1, x2, x3)
 
@@ -232,6 +298,8 @@ class _VecController:
         cfg = self.cfg
         if cfg.observer:
             self.mL_hat = self.observer.update(y1, y2, y3, self.dt)
+        if self.flow is not None:
+            self.theta_hat = self.flow.update(y2, y3)
         x1, x2, x3 = self.predict(t, y1, y2, y3)
         if cfg.sign_mode == 'numerator':
             plus = np.ones(self.n)
@@ -242,12 +310,18 @@ class _VecController:
                 u = np.where(neg, u_neg, u)
         else:
             u, _ = self._law(x1, x2, x3, ref, np.where(self.u_prev < 0.0, -1.0, 1.0))
+        if self.flow is not None:
+            u = u / self.theta_hat
         u = np.where(np.isfinite(u), u, 0.0)
         u = np.clip(u, -cfg.i_max, cfg.i_max)
         self.u_prev = u
         if self._predictor is not None:
+            if self.flow is not None:
+                self.flow.hold(self.pending[0])
             self.pending.append(u)
             self.pending.popleft()
+        elif self.flow is not None:
+            self.flow.hold(u)
         return u
 
     def _law(self, x1: np.ndarray, x2: np.ndarray, x3: np.ndarray,

@@ -68,6 +68,23 @@ def test_batch_columns_equal_offline_simulate(config: str, rate: float, delay: i
         assert res.rms_u_A[i] == pytest.approx(m['rms_u_A'], rel=1e-9)
 
 
+@pytest.mark.parametrize('flow_adapt', ['true', 'false'])
+def test_batch_equals_offline_with_and_without_flow_adapt(flow_adapt: str) -> None:
+    """The valve-flow gain estimator (flow_adapt.py) runs vectorised too."""
+    from eha_control.params import SCHEMA
+
+    if 'flow_adapt' not in SCHEMA['eha_controller']:
+        pytest.skip('eha_controller.flow_adapt is not in this tree')
+    params = _params('eha.yaml', 1000.0, 2, [f'eha_controller.flow_adapt={flow_adapt}'])
+    factors = draw_factors(3, 0.2, seed=5)
+    res = simulate_batch(params, factors, 1.0, 1, record=True)
+    for i in range(3):
+        ref = simulate(_scalar_params(params, factors, i, int(res.seeds[i])), 1.0, 1)
+        np.testing.assert_allclose(res.x[:, i, 0], ref.x[:, 0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res.u[:, i], ref.u, rtol=0, atol=1e-12)
+        assert res.rms_e1_m[i] == pytest.approx(ref.metrics['rms_e1_m'], rel=1e-9)
+
+
 def test_spread_zero_same_seed_gives_identical_columns() -> None:
     params = _params('eha.yaml', 1000.0, 1)
     factors = draw_factors(4, 0.0, seed=3)
