@@ -30,7 +30,7 @@ from rclpy.node import Node
 
 from eha_control import params as P
 from eha_control.controller import Controller
-from eha_control.ros_params import declare_schema, guard_live_changes, run_node
+from eha_control.ros_params import Throttle, declare_schema, guard_live_changes, run_node
 from eha_msgs_py import contract as C
 
 __all__ = ['ControllerNode', 'ReferenceBuffer', 'main']
@@ -58,8 +58,13 @@ class ReferenceBuffer:
             pts[t] = vals
 
     def prune(self, before_ns: int) -> None:
+        """Forget points older than ``before_ns - keep_ns`` (keeping the latest such one) and,
+        whatever the states do, points more than ``2 keep_ns`` older than the newest point."""
         times = self.times
-        i = bisect.bisect_left(times, before_ns - self.keep_ns)
+        if not times:
+            return
+        cut = max(before_ns, times[-1] - self.keep_ns) - self.keep_ns
+        i = bisect.bisect_left(times, cut)
         if i > 1:
             for t in times[:i - 1]:
                 del self.points[t]
@@ -98,12 +103,13 @@ class ControllerNode(Node):
     def __init__(self, args: Sequence[str] | None = None, **kwargs: Any) -> None:
         super().__init__('eha_controller', **kwargs)
         self.values = declare_schema(self, SECTION, args)
+        self.throttle = Throttle(1.0)
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
         self.exit_code = 0
         self._build()
         guard_live_changes(self, SECTION, self._apply)
         self.joint = self.values['joint_name']
-        self.refs = ReferenceBuffer(keep_ns=50 * self.dt_ns)
+        self.refs = ReferenceBuffer(keep_ns=max(1_000_000_000, 50 * self.dt_ns))
         self.pending: deque[tuple[int, float, float, float]] = deque()
         self.last_stamp: int | None = None
         self.origin_ns: int | None = 0 if self.lockstep else None
@@ -151,17 +157,21 @@ class ControllerNode(Node):
         try:
             samples = C.read_reference(msg, self.joint)
         except C.ContractError as exc:
-            self.get_logger().warning(f'bad reference: {exc}', throttle_duration_sec=1.0)
+            if self.throttle('t1'):
+                self.get_logger().warning(f'bad reference: {exc}')
             return
         self.refs.add(samples)
         if self.pending:
             self._process()
+        else:
+            self.refs.prune(self.last_stamp if self.last_stamp is not None else 0)
 
     def _on_state(self, msg: Any) -> None:
         try:
             stamp, y1, y2, force = C.read_state(msg, self.joint)
         except C.ContractError as exc:
-            self.get_logger().warning(f'bad joint_states: {exc}', throttle_duration_sec=1.0)
+            if self.throttle('t2'):
+                self.get_logger().warning(f'bad joint_states: {exc}')
             return
         last = self.pending[-1][0] if self.pending else self.last_stamp
         if last is not None and stamp <= last:
@@ -186,15 +196,16 @@ class ControllerNode(Node):
                     ref = early
             if ref is None:
                 if self.lockstep or len(self.pending) == 1:
-                    self.get_logger().info(
-                        f'waiting for the reference at {need * 1e-9:.4f} s',
-                        throttle_duration_sec=2.0)
+                    if self.throttle('t3'):
+                        self.get_logger().info(
+                            f'waiting for the reference at {need * 1e-9:.4f} s')
                     return
                 self.pending.popleft()
                 self.dropped += 1
-                self.get_logger().warning(
-                    f'no reference for the sample at {stamp * 1e-9:.4f} s: no command '
-                    f'({self.dropped} dropped)', throttle_duration_sec=1.0)
+                if self.throttle('t4'):
+                    self.get_logger().warning(
+                        f'no reference for the sample at {stamp * 1e-9:.4f} s: no command '
+                        f'({self.dropped} dropped)')
                 continue
             self.pending.popleft()
             self._step(stamp, y1, y2, force, ref)
@@ -208,8 +219,9 @@ class ControllerNode(Node):
             u = self.ctrl.step(t, y1, y2, y3, ref)
         except (ArithmeticError, ValueError) as exc:  # a diverged state (inf, nan)
             u = 0.0
-            self.get_logger().error(f'controller step failed at {stamp * 1e-9:.4f} s '
-                                    f'({exc!r}): sending 0 A', throttle_duration_sec=1.0)
+            if self.throttle('t5'):
+                self.get_logger().error(f'controller step failed at {stamp * 1e-9:.4f} s '
+                                        f'({exc!r}): sending 0 A')
         C.make_command(stamp, self.joint, u, self._cmd_msg)
         self.pub_cmd.publish(self._cmd_msg)
         self.last_stamp = stamp

@@ -5,13 +5,19 @@ grid, from its stamp on: point i is at stamp + i / rate.
 
 * realtime (``use_sim_time: false``): the profile's t = 0 is the stamp of the first
   ``joint_states`` sample (so plant and reference share one timeline and one grid); from then
-  a wall-clock timer at ``rate_hz`` publishes the preview that starts at the current sample
-  (every ``publish_every`` samples; default every sample).
+  a wall-clock timer at ``rate_hz`` publishes the preview that starts at the current sample,
+  every ``publish_every`` samples (default ``preview // 2``, see below).
 * lockstep (``use_sim_time: true``): t = 0 is sim time 0 and ``/clock`` ticks drive the
-  stream: the preview from tick j is published when j has advanced by ``preview // 2``
-  samples since the last one (a preview is ~130 us of deserialisation for the controller, so
-  one per tick would halve the lockstep rate), and again when a tick is re-published (the
-  sim's start-up handshake).  The controller therefore always finds its point on the grid as
+  stream: the preview from tick j is published when j has advanced by ``publish_every``
+  samples since the last one, and again when a tick is re-published (the sim's start-up
+  handshake).
+
+Every sample of the timeline is covered at the rate either way; ``publish_every`` only says
+how often a fresh preview goes out.  The default, ``preview // 2``, is a CPU decision: a
+20-point ``JointTrajectory`` costs ~40 us to publish and ~130 us to deserialise in rclpy, so
+one per sample costs ~30 % of a core in this node and ~15 % in the controller (measured on
+the 2-core target), which is what a 3-process 1 kHz loop cannot spare; ``publish_every: 1``
+restores one message per sample.  The controller therefore always finds its point on the grid as
   long as ``delay_comp + lead_s * rate <= preview - preview // 2 + 1`` (it waits, and says
   so, otherwise).
 """
@@ -35,9 +41,9 @@ __all__ = ['ReferenceNode', 'main']
 
 SECTION = 'eha_reference'
 EXTRAS = (
-    Extra('publish_every', 0, 'publish a preview every N samples (0: auto = 1 in realtime, '
-          'preview // 2 in lockstep); every sample stays covered while N <= preview, and the '
-          'controller needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
+    Extra('publish_every', 0, 'publish a preview every N samples (0: auto = preview // 2; 1: '
+          'every sample); every sample stays covered while N <= preview, and the controller '
+          'needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
 )
 
 
@@ -98,13 +104,14 @@ class ReferenceNode(Node):
         self.get_logger().info(f'profile t = 0 at the first joint_states sample '
                                f'({self.epoch_ns * 1e-9:.6f} s)')
         self.publish_from(0)
-        self.timer = self.create_timer(self.dt_ns * 1e-9, self._on_tick)
+        # one timer per stride (not per sample): the preview's start is taken from the clock
+        self.timer = self.create_timer(self.stride * self.dt_ns * 1e-9, self._on_tick)
 
     @property
     def stride(self) -> int:
         n = self.extra['publish_every']
         if n <= 0:
-            n = max(1, len(self._pts) // 2) if self.lockstep else 1
+            n = max(1, len(self._pts) // 2)
         return min(n, len(self._pts))
 
     def _on_tick(self) -> None:
@@ -112,7 +119,7 @@ class ReferenceNode(Node):
             sub, self.sub_first = self.sub_first, None
             self.destroy_subscription(sub)
         j = (self.get_clock().now().nanoseconds - (self.epoch_ns or 0)) // self.dt_ns
-        if j >= self.last_j + self.stride:
+        if j > self.last_j:  # the timer sets the cadence
             self.publish_from(j)
 
     def _on_clock(self, msg: Any) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -27,6 +28,7 @@ from eha_control import params as P
 __all__ = [
     'ConfigError',
     'Extra',
+    'Throttle',
     'declare_extras',
     'declare_schema',
     'descriptor',
@@ -54,6 +56,27 @@ class Extra:
     lo: float | None = None
     hi: float | None = None
     read_only: bool = True
+
+
+class Throttle:
+    """Per-key log rate limit, checked *before* calling the logger.
+
+    rclpy's own ``throttle_duration_sec`` inspects the caller's frame and source file on
+    every call, throttled or not (~60 us): at 1 kHz that alone makes a late loop later.
+    Use ``if self.throttle('key'): self.get_logger().warning(f'...')``.
+    """
+
+    def __init__(self, period_s: float = 1.0) -> None:
+        self.period_ns = int(period_s * 1e9)
+        self._last: dict[str, int] = {}
+
+    def __call__(self, key: str) -> bool:
+        now = time.monotonic_ns()
+        last = self._last.get(key)
+        if last is not None and now - last < self.period_ns:
+            return False
+        self._last[key] = now
+        return True
 
 
 def descriptor(name: str, spec: P.Spec) -> Any:

@@ -39,8 +39,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from eha_control import params as P
-from eha_control.ros_params import Extra, declare_extras, declare_schema, guard_live_changes
-from eha_control.ros_params import run_node
+from eha_control.ros_params import (Extra, Throttle, declare_extras, declare_schema,
+                                    guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 from eha_sim.plant import Plant
 
@@ -81,19 +81,18 @@ class RttHistogram:
         """q-quantile [s] (upper edge of its bin), None without samples."""
         if self.n == 0:
             return None
-        target = q * self.n
-        acc = 0
-        for i, c in enumerate(self.counts):
-            acc += c
-            if acc >= target and c:
-                return min((i + 1) * self.BIN_NS, self.max_ns) * 1e-9
-        return self.max_ns * 1e-9
+        import numpy as np
+
+        cum = np.cumsum(np.frombuffer(self.counts, dtype=np.int64))
+        i = int(np.searchsorted(cum, q * self.n))
+        return min((i + 1) * self.BIN_NS, self.max_ns) * 1e-9
 
 
 class SimNode(Node):
     def __init__(self, args: Sequence[str] | None = None, **kwargs: Any) -> None:
         super().__init__('eha_sim', **kwargs)
         self.values = declare_schema(self, SECTION, args, EXTRAS)
+        self.throttle = Throttle(1.0)
         self.extra = declare_extras(self, EXTRAS, args)
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
         self.finished = False
@@ -192,16 +191,18 @@ class SimNode(Node):
             self._hs_timer = self.create_timer(_HANDSHAKE_PERIOD_S, self._republish_first,
                                                clock=steady)
         else:
+            # the timer's grid is its creation time + n dt: take the epoch just before it,
+            # so a tick is "late" only when it comes a whole period after its sample time
             self.epoch_ns = self.get_clock().now().nanoseconds
+            self._tick_timer = self.create_timer(self.dt_ns * 1e-9, self._on_tick)
             self._publish_next()
             self._latch_and_integrate()
-            self._tick_timer = self.create_timer(self.dt_ns * 1e-9, self._on_tick)
 
     def _republish_first(self) -> None:
         if not self.handshake:
             return
-        self.get_logger().info('waiting for the command for sample 0 (handshake)',
-                               throttle_duration_sec=2.0)
+        if self.throttle('t1'):
+            self.get_logger().info('waiting for the command for sample 0 (handshake)')
         self._publish(0, self._x_pub, self._y_pub)
 
     # -- the loop -----------------------------------------------------------------------
@@ -243,8 +244,9 @@ class SimNode(Node):
         self._y = self.plant.measure()
         x = self._x
         if not (abs(x[0]) < 1.0 and abs(x[2]) < 10.0 * self.cfg.params.Ps):
-            self.get_logger().warning(f'plant state out of range at t = {self.plant.t:.4f} s: '
-                                      f'x = {x}', throttle_duration_sec=1.0)
+            if self.throttle('t2'):
+                self.get_logger().warning(f'plant state out of range at t = {self.plant.t:.4f} s: '
+                                          f'x = {x}')
 
     def _on_tick(self) -> None:
         if self.finished or self.done:
@@ -257,8 +259,8 @@ class SimNode(Node):
             self.k += 1
             self.missed_samples += 1
             self._latch_and_integrate()
-            self.get_logger().warning(f'late tick: skipped sample {self.k}',
-                                      throttle_duration_sec=1.0)
+            if self.throttle('t3'):
+                self.get_logger().warning(f'late tick: skipped sample {self.k}')
         self._publish_next()
         if not self.done:
             self._latch_and_integrate()
@@ -278,9 +280,10 @@ class SimNode(Node):
             self._held = latest[1]
         elif self.closed_at is not None:
             self.lost_commands += 1
-            self.get_logger().warning(
-                f'no command for sample {k - 1} at t_{k}: holding {self._held:.6g} A '
-                f'({self.lost_commands} lost)', throttle_duration_sec=1.0)
+            if self.throttle('t4'):
+                self.get_logger().warning(
+                    f'no command for sample {k - 1} at t_{k}: holding {self._held:.6g} A '
+                    f'({self.lost_commands} lost)')
 
     @property
     def done(self) -> bool:
@@ -291,12 +294,14 @@ class SimNode(Node):
         try:
             stamp, u = C.read_command(msg, self.joint)
         except C.ContractError as exc:
-            self.get_logger().warning(f'bad valve_command: {exc}', throttle_duration_sec=1.0)
+            if self.throttle('t5'):
+                self.get_logger().warning(f'bad valve_command: {exc}')
             return
         j, rem = divmod(stamp - self.epoch_ns, self.dt_ns)
         if rem or j < 0 or j > self.k:
-            self.get_logger().warning(f'valve_command stamp {stamp} ns is not a published '
-                                      'sample', throttle_duration_sec=1.0)
+            if self.throttle('t6'):
+                self.get_logger().warning(f'valve_command stamp {stamp} ns is not a published '
+                                          'sample')
             return
         if self.lockstep and (j in self._cmds or j < self.k - 1):
             return  # a reply to a re-published (handshake) sample
