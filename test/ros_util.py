@@ -1,0 +1,202 @@
+"""Shared helpers for the ROS tests (test/test_ros_*.py): real node processes, real DDS.
+
+Every test gets a private ``ROS_DOMAIN_ID`` (10-29 on this machine) and discovery limited to
+localhost; every process a test starts is ended by the test (``NodeProcess.stop``), and every
+in-test listener has its own ``rclpy.Context``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+REPO = Path(__file__).resolve().parent.parent
+PAPER = REPO / 'config' / 'paper.yaml'
+
+#: a configuration that is stable at 1 kHz with one sample of delay (checked offline in
+#: test_ros_lockstep.py): pole placement with delay compensation
+STABLE_SETS = (
+    'eha_controller.design=poles',
+    'eha_controller.pole_real=200.0',
+    'eha_controller.pole_wn=400.0',
+    'eha_controller.delay_comp=1',
+)
+
+#: node name -> python module (what ``ros2 run eha_joint <exe>`` starts)
+MODULES = {
+    'eha_sim': 'eha_sim.sim_node',
+    'eha_controller': 'eha_control.controller_node',
+    'eha_reference': 'eha_control.reference_node',
+}
+
+
+def ros_env(domain: int) -> dict[str, str]:
+    """Environment for a child process in ``domain`` (10-29 here), localhost discovery."""
+    assert 10 <= domain <= 29, 'ROS tests use ROS_DOMAIN_ID 10-29 on this machine'
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.pop('ROS_STATIC_PEERS', None)
+    env['PYTHONPATH'] = os.pathsep.join(
+        [str(REPO)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def params_with(sets: Iterable[str] = STABLE_SETS, base: Path = PAPER) -> dict[str, Any]:
+    """Validated ``{node: {name: value}}`` = ``base`` + ``NODE.PARAM=VALUE`` overrides."""
+    from eha_control import params as P
+
+    values = P.load_params(base)
+    for s in sets:
+        P.parse_override(s, values)
+    return values
+
+
+def write_params(path: Path, values: dict[str, dict[str, Any]]) -> Path:
+    """Write ``values`` as one ROS 2 params file (one section per node)."""
+    doc = {node: {'ros__parameters': dict(v)} for node, v in values.items()}
+    path.write_text(yaml.safe_dump(doc, sort_keys=True), encoding='utf-8')
+    return path
+
+
+class NodeProcess:
+    """One node in its own process (own session); output to a log file; ``stop()`` ends it."""
+
+    def __init__(self, name: str, args: list[str], domain: int, log_dir: Path,
+                 module: str | None = None) -> None:
+        self.name = name
+        self.log_path = log_dir / f'{name}.log'
+        self._log = self.log_path.open('wb')
+        cmd = [sys.executable, '-m', module or MODULES[name], *args]
+        self.proc = subprocess.Popen(cmd, env=ros_env(domain), stdout=self._log,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def output(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text(encoding='utf-8', errors='replace')
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def cpu_s(self) -> float | None:
+        """User + system CPU time so far [s] (from /proc)."""
+        try:
+            fields = Path(f'/proc/{self.pid}/stat').read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            return None
+        return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL; return the exit code."""
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0),
+                          (signal.SIGKILL, 3.0)):
+            if self.proc.poll() is not None:
+                break
+            self.proc.send_signal(sig)
+            if self.wait(wait) is not None:
+                break
+        self._log.close()
+        return self.proc.returncode
+
+
+def start_nodes(names: Iterable[str], domain: int, params_file: Path, log_dir: Path, *,
+                lockstep: bool, extra: dict[str, list[str]] | None = None
+                ) -> dict[str, NodeProcess]:
+    """Start nodes with ``--ros-args --params-file FILE -p use_sim_time:=...`` (+ extra)."""
+    extra = extra or {}
+    procs = {}
+    for n in names:
+        args = ['--ros-args', '--params-file', str(params_file),
+                '-p', f'use_sim_time:={"true" if lockstep else "false"}', *extra.get(n, [])]
+        procs[n] = NodeProcess(n, args, domain, log_dir)
+    return procs
+
+
+def stop_all(procs: dict[str, NodeProcess]) -> dict[str, int]:
+    return {n: p.stop() for n, p in procs.items()}
+
+
+class Listener:
+    """An in-test rclpy node (own Context) collecting messages from contract topics."""
+
+    def __init__(self, domain: int, topics: Iterable[Any], depth: int = 5000,
+                 name: str = 'eha_test_listener') -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.experimental import EventsExecutor
+        from rclpy.qos import QoSProfile
+
+        assert 10 <= domain <= 29
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.messages: dict[str, list[Any]] = {}
+        self.lock = threading.Lock()
+        for topic in topics:
+            q = topic.qos()
+            qos = QoSProfile(history=q.history, depth=depth, reliability=q.reliability,
+                             durability=q.durability)
+            self.messages[topic.name] = []
+            self.node.create_subscription(topic.type, topic.name, self._saver(topic.name), qos)
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _saver(self, name: str) -> Any:
+        def save(msg: Any) -> None:
+            with self.lock:
+                self.messages[name].append(msg)
+        return save
+
+    def _spin(self) -> None:
+        while not self._stop and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def get(self, name: str) -> list[Any]:
+        with self.lock:
+            return list(self.messages[name])
+
+    def wait_for(self, name: str, count: int, timeout: float) -> list[Any]:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            got = self.get(name)
+            if len(got) >= count:
+                return got
+            time.sleep(0.05)
+        return self.get(name)
+
+    def close(self) -> None:
+        import rclpy
+
+        self._stop = True
+        self.thread.join(5.0)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self) -> Listener:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

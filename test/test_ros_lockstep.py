@@ -1,0 +1,78 @@
+"""Lockstep mode: a ROS run with a seed equals ``offline.simulate(params, T, delay=1)`` with
+the same seed and parameters — the sim's ground-truth x1 within 1e-9 m at every sample."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, params_with, ros_env, start_nodes,
+                      stop_all, write_params)
+
+pytest.importorskip('rclpy')
+
+from eha_control import offline  # noqa: E402
+from eha_msgs_py import contract as C  # noqa: E402
+
+DURATION = 1.0
+SETS = STABLE_SETS + ('eha_sim.seed=7', 'eha_sim.load_case=2')
+
+
+def test_the_test_configuration_is_stable_offline():
+    r = offline.simulate(params_with(SETS), 3.0, delay=1)
+    assert r.metrics['stable'], r.metrics
+    assert r.metrics['rms_e1_m'] < 3e-3
+
+
+def test_lockstep_run_equals_offline_simulate(tmp_path):
+    values = params_with(SETS)
+    ref = offline.simulate(values, DURATION, delay=1)
+    n = len(ref.t)
+    pf = write_params(tmp_path / 'p.yaml', values)
+    sim_args = ['-p', f'duration:={DURATION}', '-p', 'wait_for_subscribers:=1',
+                '-p', f'summary_file:={tmp_path / "summary.json"}']
+    with Listener(22, [C.GROUND_TRUTH, C.CONTROLLER_STATE]) as lis:
+        procs = start_nodes(MODULES, 22, pf, tmp_path, lockstep=True,
+                            extra={'eha_sim': sim_args})
+        try:
+            truth = lis.wait_for(C.GROUND_TRUTH.name, n, timeout=90.0)
+            ctrl = lis.wait_for(C.CONTROLLER_STATE.name, n - 1, timeout=10.0)
+        finally:
+            codes = stop_all(procs)
+    assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
+    dt_ns = round(1e9 / values['eha_sim']['rate_hz'])
+    x1 = {}
+    for m in truth:
+        k, rem = divmod(C.time_to_ns(m.header.stamp), dt_ns)
+        assert rem == 0
+        x1[k] = m.position[0]
+    assert sorted(x1) == list(range(n)), 'every sample exactly once (ground truth is deep)'
+    got = np.array([x1[k] for k in range(n)])
+    np.testing.assert_allclose(got, ref.x[:, 0], rtol=0.0, atol=1e-9)
+    # the controller's side too: the command sequence is the offline one
+    u = {C.time_to_ns(m.header.stamp) // dt_ns: m.position[5] for m in ctrl}
+    ks = sorted(k for k in u if k < n)
+    np.testing.assert_allclose([u[k] for k in ks], ref.u[ks], rtol=0.0, atol=1e-9)
+    summary = json.loads((tmp_path / 'summary.json').read_text())
+    assert summary['samples'] == n and summary['lost_commands'] == 0
+
+
+def test_eha_run_lockstep_json_matches_offline_metrics(tmp_path):
+    values = params_with(SETS)
+    ref = offline.simulate(values, DURATION, delay=1).metrics
+    pf = write_params(tmp_path / 'p.yaml', values)
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
+                        '--mode', 'lockstep', '--duration', str(DURATION), '--json'],
+                       env=ros_env(23), cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout)
+    assert m['status'] == 'complete' and m['samples'] == ref['samples'], m
+    assert m['rms_e1_m'] == pytest.approx(ref['rms_e1_m'], abs=1e-9)
+    assert m['max_abs_e1_m'] == pytest.approx(ref['max_abs_e1_m'], abs=1e-9)
+    assert m['stable'] == ref['stable']
+    assert m['lost_commands'] == 0 and m['rate_hz'] > 0
+    assert m['rtt_p50_s'] is not None and m['rtt_p50_s'] <= m['rtt_p99_s']

@@ -1,0 +1,64 @@
+"""Clean shutdown: SIGINT ends every node quickly with exit code 0, and ``eha run`` stops its
+nodes (SIGINT, SIGTERM, SIGKILL) when it is interrupted."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from ros_util import MODULES, REPO, STABLE_SETS, Listener, params_with, ros_env, start_nodes
+from ros_util import write_params
+
+pytest.importorskip('rclpy')
+
+DOMAIN = 25
+
+
+def test_sigint_while_running_exits_zero_quickly(tmp_path):
+    pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
+    with Listener(DOMAIN, []):  # a ground-truth-free listener: the sim starts on its own
+        procs = start_nodes(MODULES, DOMAIN, pf, tmp_path, lockstep=False)
+        try:
+            time.sleep(4.0)
+            alive = {n: p.proc.poll() is None for n, p in procs.items()}
+            t0 = time.monotonic()
+            for p in procs.values():
+                p.proc.send_signal(signal.SIGINT)
+            codes = {n: p.wait(10.0) for n, p in procs.items()}
+            took = time.monotonic() - t0
+        finally:
+            for p in procs.values():
+                p.stop()
+    assert all(alive.values()), {n: p.output()[-1500:] for n, p in procs.items()}
+    assert codes == {n: 0 for n in MODULES}, {n: p.output()[-1500:] for n, p in procs.items()}
+    assert took < 5.0
+    for p in procs.values():
+        assert 'FATAL' not in p.output() and 'Traceback' not in p.output(), p.output()
+
+
+def test_interrupted_bringup_stops_its_nodes(tmp_path):
+    pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
+    proc = subprocess.Popen([sys.executable, '-m', 'eha_control.cli', 'run', '--params',
+                             str(pf), '--duration', '60', '--log-dir', str(tmp_path / 'logs')],
+                            env=ros_env(26), cwd=REPO, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = ''
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60 and 'samples/s' not in seen:
+            seen += proc.stderr.readline()
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, seen + err
+    assert 'exited with code' not in err, err  # every node exited 0
+    with Listener(26, []) as lis:
+        time.sleep(2.0)
+        names = {n for n, _ in lis.node.get_node_names_and_namespaces()}
+    assert not names & set(MODULES), names
