@@ -153,8 +153,10 @@ class _BatchPlant:
         self.ps = np.array([it._ps for it in integrators])
         self.neg_load = -mL * np.array([it._inv_m for it in integrators])  # -mL / m
         self.d, self.case, self.f = d, case, mod_freq_hz
-        self.z = np.empty((5, n))
+        self.z = np.empty((5, n))  # [x1, x2, x3, n2, n3] at the start of a step
         self.dn = np.empty((2, n))
+        self.a = np.empty((3, n))
+        self.corr = np.empty((3, n))
 
     def _mod(self, t: float) -> float:
         return 1.0 + math.sin(2.0 * math.pi * self.f * t) if self.case == 2 else 1.0
@@ -164,16 +166,20 @@ class _BatchPlant:
         s = np.where(u < 0.0, -1.0, 1.0)
         gu = self.g * u
         z, dn, h, d = self.z, self.dn, self.h, self.d
+        a, corr = self.a, self.corr
+        z[0:3] = x
         for i in range(substeps):
             t = t0 + i * h
-            z[0:3] = x
-            z[3] = self.neg_load * self._mod(t) * np.sin(d * x[0])
-            z[4] = gu * np.sqrt(np.maximum(self.ps - s * x[2], 0.0))
-            a = np.einsum('ijn,jn->in', self.m1, z)
-            dn[0] = self.neg_load * self._mod(t + h) * np.sin(d * a[0]) - z[3]
-            dn[1] = gu * np.sqrt(np.maximum(self.ps - s * a[2], 0.0)) - z[4]
-            x = a + np.einsum('ijn,jn->in', self.m2, dn)
-        return x
+            load0 = self.neg_load if self.case != 2 else self.neg_load * self._mod(t)
+            load1 = self.neg_load if self.case != 2 else self.neg_load * self._mod(t + h)
+            np.multiply(load0, np.sin(d * z[0]), out=z[3])
+            np.multiply(gu, np.sqrt(np.maximum(self.ps - s * z[2], 0.0)), out=z[4])
+            np.einsum('ijn,jn->in', self.m1, z, out=a)
+            np.subtract(load1 * np.sin(d * a[0]), z[3], out=dn[0])
+            np.subtract(gu * np.sqrt(np.maximum(self.ps - s * a[2], 0.0)), z[4], out=dn[1])
+            np.einsum('ijn,jn->in', self.m2, dn, out=corr)
+            np.add(a, corr, out=z[0:3])
+        return z[0:3].copy()
 
 
 def _root(p: EHAParams, x3: np.ndarray, sign_u: np.ndarray) -> np.ndarray:
