@@ -260,12 +260,14 @@ def main(argv: list[str] | None = None) -> int:
                     'seeds: one table (markdown, or JSON with --json) and one e1 figure per '
                     'case. Exit 0 all rows stable, 1 some row unstable, 2 bad parameters.')
     add_common(ap)
+    ap._option_string_actions['--seed'].help = (
+        "first noise seed: each row runs seeds seed .. seed+N-1 (default: the file's)")
     ap.add_argument('--cases', type=_cases, default=[1, 2], metavar='1,2',
                     help='load cases to run (default 1,2)')
     ap.add_argument('--delay', type=int, default=None, metavar='N',
                     help="transport delay in samples (default: the controller's delay_comp)")
     ap.add_argument('--seeds', type=int, default=3, metavar='N',
-                    help='noise seeds 0..N-1 per row (default 3)')
+                    help='noise seeds per row: seed .. seed+N-1 (default 3)')
     ap.add_argument('--duration', type=float, default=2.0, metavar='S', help='run length (2 s)')
     ap.add_argument('--dob-low', type=float, default=10.0, metavar='RAD_S',
                     help='low DOB bandwidth (default 10 rad/s, below the load spectrum)')
@@ -284,6 +286,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f'--delay must be >= 0 samples, got {args.delay}')
     if args.dob_low <= 0 or (args.dob_high is not None and args.dob_high <= 0):
         ap.error('--dob-low and --dob-high must be > 0 rad/s')
+    if args.case is not None:  # the common --case: one case, same as --cases N
+        args.cases = [args.case]
     args.case = None
     try:
         params, path = apply_common(args)

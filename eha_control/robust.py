@@ -195,8 +195,10 @@ def _divide(p: EHAParams, bracket: np.ndarray, root: np.ndarray) -> np.ndarray:
 class _VecFlow:
     """``flow_adapt.FlowGainEstimator.update``/``hold`` over N runs (arrays of shape (N,)).
 
-    Written operation for operation from the scalar estimator; its derived constants
-    (forgetting, leakage, filter pole, regressor scale) are taken from a scalar instance.
+    Written operation for operation from the scalar estimator (which has branches, so it
+    cannot run on arrays itself); its derived constants (forgetting, leakage, filter pole,
+    regressor scale) are taken from a scalar instance.  ``test_robust.py`` compares the batch
+    with ``offline.simulate`` with ``flow_adapt`` on, so a change to one and not the other fails.
     """
 
     def __init__(self, cfg: ControllerConfig, n: int) -> None:
@@ -228,12 +230,14 @@ class _VecFlow:
             f1 = self.Phi / self.scale
             f2 = (self.Phi - phi_prev) / self.scale * fa.G_SCALE
             y = self.Y / self.scale
+            ex = f1 * f1 + f2 * f2
+            wd = np.sqrt(ex / (ex + fa.EXC_SQ))  # excitation weighting of the regression
+            f1, f2, y = f1 * wd, f2 * wd, y * wd
             p11, p12, p22 = self.P11, self.P12, self.P22
             a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
             den = 1.0 + f1 * a1 + f2 * a2
             k1, k2 = a1 / den, a2 / den
             e = y - self.theta * f1 - self.c * f2
-            ex = f1 * f1 + f2 * f2
             w_rest = fa.PHI0_SQ / (ex + fa.PHI0_SQ)
             th = self.theta + k1 * e - self.sigma * (self.theta - 1.0) * w_rest
             cc = self.c + k2 * e - self.sigma * self.c * w_rest
@@ -540,6 +544,8 @@ def main(argv: list[str] | None = None) -> int:
                     'the controller keeps its nominal model. Exit 0 all stable, 1 some run '
                     'unstable, 2 bad parameters.')
     add_common(ap)
+    ap._option_string_actions['--seed'].help = (
+        "seed of the parameter draws (default 0); run i's noise seed is eha_sim.seed + i")
     ap.add_argument('--n', type=int, default=200, metavar='N', help='runs (default 200)')
     ap.add_argument('--spread', type=float, default=0.2,
                     help='relative half-width of the uniform draws (default 0.2)')
