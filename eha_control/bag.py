@@ -26,7 +26,7 @@ import shutil
 import struct
 import sys
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ __all__ = [
     'BagError',
     'BagInfo',
     'BagWriter',
+    'bag_topics',
     'McapScan',
     'bag_info',
     'contract_qos',
@@ -263,21 +264,38 @@ def _records(buf: memoryview, pos: int, end: int) -> Iterator[tuple[int, int, in
         pos = body + n
 
 
-def scan_mcap(path: str | Path,
-              on_message: Any = None) -> McapScan:
-    """Pass over ``path`` record by record; ``on_message(channel_id, log_time, data)``.
+def scan_mcap(path: str | Path, on_message: Any = None,
+              topics: Collection[str] | None = None) -> McapScan:
+    """Pass over ``path`` record by record; ``on_message(channel_id, log_time, data)`` for
+    each message (of ``topics`` only, if given).
 
     Never raises for damaged content: it stops at the first incomplete or inconsistent
     record and says so in ``error``; messages before that point are all delivered.
     """
+    import mmap
+
     path = Path(path)
-    data = path.read_bytes()
-    buf = memoryview(data)
-    out = McapScan(size=len(data))
-    if len(data) < len(MAGIC) or bytes(buf[:8]) != MAGIC:
+    with path.open('rb') as f:
+        size = path.stat().st_size
+        if size < len(MAGIC):
+            out = McapScan(size=size, error=f'{path}: not an MCAP file (too short)')
+            return out
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            buf = memoryview(mm)
+            try:
+                return _scan(path, buf, size, on_message, topics)
+            finally:
+                buf.release()
+
+
+def _scan(path: Path, buf: memoryview, size: int, on_message: Any,
+          topics: Collection[str] | None) -> McapScan:
+    out = McapScan(size=size)
+    if bytes(buf[:8]) != MAGIC:
         out.error = f'{path}: not an MCAP file (bad magic)'
         return out
     out.valid_end = pos = 8
+    wanted: set[int] = set()
 
     def inner(op: int, b: memoryview, s: int, e: int) -> None:
         if op == _OP_SCHEMA:
@@ -292,14 +310,16 @@ def scan_mcap(path: str | Path,
             enc, p = _str(b, p)
             meta, p = _map(b, p)
             out.channels[cid] = (sid, topic, enc, meta)
+            if topics is None or topic in topics:
+                wanted.add(cid)
         elif op == _OP_MESSAGE:
             cid, _seq, log_time, _pub = struct.unpack_from('<HIQQ', b, s)
             out.messages += 1
-            if on_message is not None:
+            if on_message is not None and cid in wanted:
                 on_message(cid, log_time, bytes(b[s + 22:e]))
 
     try:
-        for op, s, e, rend in _records(buf, pos, len(data)):
+        for op, s, e, rend in _records(buf, pos, size):
             if op in (_OP_DATA_END, _OP_FOOTER):
                 out.complete = True
                 out.valid_end = rend
@@ -373,6 +393,28 @@ def _intact(path: Path) -> bool:
         return False
 
 
+def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
+    """topic -> (msgtype, message count) of a bag (its summary, or a scan if it is damaged)."""
+    path = Path(path)
+    if _intact(path):
+        from rosbags.highlevel import AnyReader
+
+        with AnyReader([path]) as reader:
+            out: dict[str, tuple[str, int]] = {}
+            for c in reader.connections:
+                n = out.get(c.topic, (c.msgtype, 0))[1]
+                out[c.topic] = (c.msgtype, n + c.msgcount)
+            return out
+    per: dict[int, int] = {}
+
+    def count(cid: int, t: int, data: bytes) -> None:
+        per[cid] = per.get(cid, 0) + 1
+
+    scan = scan_mcap(find_mcap(path), count)
+    return {topic: (scan.schemas.get(sid, ('',))[0], per.get(cid, 0))
+            for cid, (sid, topic, _, _) in scan.channels.items()}
+
+
 def open_messages(path: str | Path,
                   topics: Sequence[str] | None = None
                   ) -> tuple[Iterator[tuple[str, str, int, bytes]], dict[str, Any]]:
@@ -395,7 +437,7 @@ def open_messages(path: str | Path,
         return gen(), {'reader': 'rosbags AnyReader', 'intact': True}
     mcap = find_mcap(path)
     got: list[tuple[int, int, bytes]] = []
-    scan = scan_mcap(mcap, lambda c, t, d: got.append((c, t, d)))
+    scan = scan_mcap(mcap, lambda c, t, d: got.append((c, t, d)), want)
     info: dict[str, Any] = {'reader': 'mcap scan', 'intact': False,
                             'warning': scan.error or 'metadata.yaml missing',
                             'bytes_after_last_complete_record': scan.size - scan.valid_end}

@@ -132,7 +132,7 @@ def load_run(path: str | Path, *, params_file: str | None = None,
     """Read the bag and join its samples; ``facts`` holds counts, gaps, rates, latencies."""
     from rosbags.typesys import Stores, get_typestore
 
-    from eha_control.bag import open_messages
+    from eha_control.bag import bag_topics, open_messages
     from eha_msgs_py import contract as C
 
     path = Path(path)
@@ -141,14 +141,19 @@ def load_run(path: str | Path, *, params_file: str | None = None,
     joint = params['eha_sim']['joint_name']
     store = get_typestore(Stores.ROS2_JAZZY)
 
-    it, how = open_messages(path)
+    listing = bag_topics(path)
+    types = {k: v[0] for k, v in listing.items()}
+    counts = {k: v[1] for k, v in sorted(listing.items())}
+    topic_of = _match_topics(list(types), ns)
+    # decode only what the report needs (the reference preview only as a fallback for x1d)
+    needed = [C.JOINT_STATES, C.VALVE_COMMAND, C.CONTROLLER_STATE, C.GROUND_TRUTH]
+    if C.CONTROLLER_STATE.name not in topic_of:
+        needed.append(C.REFERENCE)
+    keep = [topic_of[t.name] for t in needed if t.name in topic_of]
+    it, how = open_messages(path, topics=keep)
     raw: dict[str, list[tuple[int, bytes]]] = {}
-    types: dict[str, str] = {}
-    for topic, msgtype, t, data in it:
+    for topic, _msgtype, t, data in it:
         raw.setdefault(topic, []).append((t, data))
-        types[topic] = msgtype
-    counts = {k: len(v) for k, v in sorted(raw.items())}
-    topic_of = _match_topics(list(raw), ns)
     invalid = 0
     diverged = False
 
@@ -443,7 +448,8 @@ def main(argv: list[str] | None = None) -> int:
         if rms is not None:
             print(f'  RMS e1 {rms * 1e6:.3f} um, max |e1| {mx * 1e6:.3f} um (t >= '
                   f'{TRANSIENT_S:g} s), peak |u| {u * 1e3:.3f} mA, saturated '
-                  f"{m['saturation_s']:.3f} s, mL settles at {m['mL_settle_s']} s")
+                  f"{m['saturation_s']:.3f} s, mL settles at "
+                  + (f"{m['mL_settle_s']:.3f} s" if m['mL_settle_s'] is not None else 'never'))
         lr = m['loop_rate_hz']
         print(f"  loop {lr:.1f} Hz" if lr else '  loop rate n/a', end='')
         lat = m['latency_state_to_command_s']
