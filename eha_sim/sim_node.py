@@ -114,6 +114,8 @@ class SimNode(Node):
                                               C.DIAGNOSTICS.qos())
         self.pub_clock = (self.create_publisher(C.CLOCK.type, C.CLOCK.name, C.CLOCK.qos())
                           if self.lockstep else None)
+        if self.lockstep:
+            self._own_clock()
         self.sub_cmd = self.create_subscription(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
                                                 self._on_command, C.VALVE_COMMAND.qos())
         self._state_msg = C.JointState()
@@ -153,6 +155,17 @@ class SimNode(Node):
             f'{"on" if v["noise"] else "off"} (seed {v["seed"]}), '
             f'{self.plant.substeps} substeps/sample, '
             f'{"until shut down" if not self.n_samples else f"{self.n_samples} samples"}')
+
+    def _own_clock(self) -> None:
+        """Lockstep: this node *is* the clock.  Its time source would subscribe to the /clock
+        it publishes (one more reader per tick, ~100 us of a lockstep sample); instead the
+        clock is set directly at every tick (``_publish``)."""
+        ts = self._time_source
+        sub = getattr(ts, '_clock_sub', None)
+        if sub is not None:
+            self.destroy_subscription(sub)
+            ts._clock_sub = None  # noqa: SLF001 - rclpy 7.1.6 has no public switch for this
+        self._set_clock = ts.clock_callback
 
     # -- parameters ---------------------------------------------------------------------
     def _apply(self, changed: dict[str, Any]) -> None:
@@ -212,6 +225,7 @@ class SimNode(Node):
         if self.pub_clock is not None:
             self._clock_msg.clock = C.ns_to_time(stamp)
             self.pub_clock.publish(self._clock_msg)
+            self._set_clock(self._clock_msg)
         t = k * self.plant.dt
         a = self.cfg.params.A
         C.make_state(stamp, self.joint, y[0], y[1], C.force_from_pressure(a, y[2]),
