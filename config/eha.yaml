@@ -10,7 +10,11 @@
 #     so a +-20 % error in alpha, gamma or m cannot make the feedback push it out,
 #   * one sample of delay compensated by predicting the state over the command in flight
 #     (delay_comp: 1) and a reference lead of that sample, the feed-forward averaged over
-#     the hold interval.
+#     the hold interval,
+#   * the valve-flow gain theta (plant gamma kv sqrt(Ps - sgn(u) x3) over the model's)
+#     estimated on line (flow_adapt: true, eha_control/flow_adapt.py) and divided out of the
+#     current: with the plant's gamma x0.8 / x1.2 or Ps = 7 MPa the 20 % flow error would
+#     otherwise be a 20 % velocity error, 0.5-0.8 mm RMS through the 20 rad/s position loop.
 # `eha check config/eha.yaml --rate 1000 --delay 1` verifies the sampled loop.
 /**:
   ros__parameters:
@@ -72,6 +76,10 @@ eha_controller:
     delay_comp: 1
     lead_s: 0.0
     i_max: 0.05
+    flow_adapt: true         # estimate the valve-flow gain theta (issue 7, part 3)
+    flow_adapt_rate: 1.0     # 1/s, least-squares forgetting while moving
+    flow_adapt_filter: 20.0  # rad/s, regression filter 1/(s + lambda)
+    flow_adapt_leak: 0.1     # 1/s, leakage to theta = 1 when standing still
 
 eha_reference:
   ros__parameters:

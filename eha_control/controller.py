@@ -24,7 +24,10 @@ Sampled implementation (``Controller``): Remark 2's previous-sample sign of u (o
 ``sign_mode='numerator'``, the exact sign: the denominator is positive, so sgn(u) is the
 sign of the bracket); optional compensation of ``delay`` samples of transport delay by
 predicting the state with the controller's model over the commands already in flight and
-evaluating the law at the time the new command will act (reference lead); current limit.
+evaluating the law at the time the new command will act (reference lead); current limit;
+optionally (``flow_adapt``) an on-line estimate theta_hat of the valve-flow gain (plant's
+gamma kv sqrt(Ps - sgn(u) x3) over the model's, see ``flow_adapt.py``): the current of (11)
+is divided by theta_hat and the prediction uses the flow theta_hat q_m.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from eha_control.flow_adapt import STATE_EPS, FlowGainEstimator
 from eha_control.model import EHAParams, ETDIntegrator, expm, linear_matrix, orifice_root
 from eha_control.observer import LoadObserver, ObserverGains
 
@@ -260,6 +264,11 @@ class ControllerConfig:
     delay_comp: int = 0  #: samples of transport delay compensated by prediction
     lead_s: float = 0.0  #: extra reference lead beyond the compensated delay [s]
     i_max: float = 0.05  #: current limit [A]
+    #: estimate the valve-flow gain theta on line and divide the current by it
+    flow_adapt: bool = False
+    flow_adapt_rate: float = 1.0  #: forgetting rate of the least squares when excited [1/s]
+    flow_adapt_filter: float = 20.0  #: regression filter lambda [rad/s]
+    flow_adapt_leak: float = 0.1  #: leakage of theta_hat to 1 without excitation [1/s]
 
     @property
     def dt(self) -> float:
@@ -290,6 +299,9 @@ class Controller:
             phi, gam = zoh_model(cfg.model, self.dt)
             self.K = tuple(float(v) for v in place_discrete(phi, gam, discrete_poles(cfg)))
         self._predictor = ETDIntegrator(cfg.model, self.dt) if cfg.delay_comp > 0 else None
+        self.flow = (FlowGainEstimator(cfg.model, self.dt, cfg.flow_adapt_rate,
+                                       cfg.flow_adapt_filter, cfg.flow_adapt_leak, cfg.i_max)
+                     if cfg.flow_adapt else None)
         self.out = LawOutput()
         self.reset()
 
@@ -299,6 +311,25 @@ class Controller:
         self.mL_hat = self.cfg.mL_init
         self.pending: deque[float] = deque([0.0] * self.cfg.delay_comp)
         self.predicted = (0.0, 0.0, 0.0)
+        self.theta_hat = 1.0
+        if self.flow is not None:
+            self.flow.reset()
+
+    @property
+    def estimator_eps(self) -> tuple[float, ...]:
+        """Perturbation sizes of the entries of ``estimator_state`` (for ``eha check``)."""
+        return STATE_EPS if self.flow is not None else ()
+
+    @property
+    def estimator_state(self) -> tuple[float, ...]:
+        """The flow-gain estimator's memory (empty without ``flow_adapt``)."""
+        return self.flow.state if self.flow is not None else ()
+
+    @estimator_state.setter
+    def estimator_state(self, values: tuple[float, ...] | list[float]) -> None:
+        if self.flow is not None:
+            self.flow.set_state(values)
+            self.theta_hat = self.flow.theta
 
     def ref_time(self, t: float) -> float:
         """The time whose reference sample ``step`` needs for the state sampled at ``t``."""
@@ -310,18 +341,21 @@ class Controller:
             return (x1, x2, x3)
         mL_hat = self.mL_hat
         d = self.cfg.model.d
+        theta = self.theta_hat  # flow of the model's current scaled by the estimated gain
 
         def tau(_t: float, q1: float) -> float:
             return mL_hat * math.sin(d * q1)
 
         for i, u in enumerate(self.pending):
-            x1, x2, x3 = self._predictor.step(t + i * self.dt, x1, x2, x3, u, tau)
+            x1, x2, x3 = self._predictor.step(t + i * self.dt, x1, x2, x3, theta * u, tau)
         return (x1, x2, x3)
 
     def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float:
         cfg = self.cfg
         if cfg.observer:
             self.mL_hat = self.observer.update(y1, y2, y3, self.dt)
+        if self.flow is not None:
+            self.theta_hat = self.flow.update(y2, y3)
         x1, x2, x3 = self.predict(t, y1, y2, y3)
         self.predicted = (x1, x2, x3)
         if cfg.sign_mode == 'numerator':
@@ -333,14 +367,21 @@ class Controller:
             sign_u = -1.0 if self.u_prev < 0.0 else 1.0
             law = self._law(x1, x2, x3, ref, sign_u)
         u = law.u
+        if self.flow is not None:
+            u /= self.theta_hat
+            law.u = u
         if not math.isfinite(u):
             u = 0.0
         lim = cfg.i_max
         u = lim if u > lim else (-lim if u < -lim else u)
         self.u_prev = u
         if self._predictor is not None:
+            if self.flow is not None:
+                self.flow.hold(self.pending[0])
             self.pending.append(u)
             self.pending.popleft()
+        elif self.flow is not None:
+            self.flow.hold(u)
         return u
 
     def _law(self, x1: float, x2: float, x3: float, ref: RefSample, sign_u: float) -> LawOutput:

@@ -167,6 +167,17 @@ SCHEMA: dict[str, dict[str, Spec]] = {
                            '', 0, 10),
         'lead_s': _nonneg(0.0, 'extra reference lead beyond the compensated delay', 's', 0.1),
         'i_max': _pos(0.05, 'controller current limit', 'A'),
+        # --- valve-flow gain estimate (eha_control.flow_adapt, issue 7 part 3) ---
+        'flow_adapt': Spec(bool, False, 'estimate the valve-flow gain theta (plant gamma kv '
+                           "sqrt(Ps - sgn(u) x3) over the model's) on line from the filtered "
+                           'pressure-equation regression; divide the current by it'),
+        'flow_adapt_rate': _pos(1.0, 'flow_adapt: forgetting rate of the recursive least '
+                                'squares while excited (memory ~ 1/rate)', '1/s', 1000.0),
+        'flow_adapt_filter': _pos(20.0, 'flow_adapt: bandwidth lambda of the regression '
+                                  'filter 1/(s + lambda)', 'rad/s', 10000.0),
+        'flow_adapt_leak': _nonneg(0.1, 'flow_adapt: leakage of theta to 1 (and of the '
+                                   'covariance) when not excited (standing still)', '1/s',
+                                   1000.0),
         # --- baselines (eha_control.baselines, issue 7) ---
         'controller': Spec(str, 'flatness_observer', "position controller: 'flatness_observer' "
                            "(paper: cascade + load observer), 'flatness' (observer off), 'dob' "
@@ -367,6 +378,10 @@ def controller_config(values: dict[str, Any]) -> ControllerConfig:
         delay_comp=values['delay_comp'],
         lead_s=values['lead_s'],
         i_max=values['i_max'],
+        flow_adapt=values['flow_adapt'],
+        flow_adapt_rate=values['flow_adapt_rate'],
+        flow_adapt_filter=values['flow_adapt_filter'],
+        flow_adapt_leak=values['flow_adapt_leak'],
     )
 
 
