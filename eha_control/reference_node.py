@@ -67,6 +67,14 @@ class ReferenceNode(Node):
         self.timer = None
         self.sub_first = None
         if self.lockstep:
+            # one /clock reader, not two: the time source's own subscription is replaced by
+            # this one, which also sets the node clock (rclpy 7.1.6 has no public switch)
+            ts = self._time_source
+            sub = getattr(ts, '_clock_sub', None)
+            if sub is not None:
+                self.destroy_subscription(sub)
+                ts._clock_sub = None  # noqa: SLF001
+            self._set_clock = ts.clock_callback
             self.sub_clock = self.create_subscription(C.CLOCK.type, C.CLOCK.name,
                                                       self._on_clock, C.CLOCK.qos())
         else:
@@ -123,6 +131,7 @@ class ReferenceNode(Node):
             self.publish_from(j)
 
     def _on_clock(self, msg: Any) -> None:
+        self._set_clock(msg)
         j = C.time_to_ns(msg.clock) // self.dt_ns
         if self.last_j < 0 or j == self.last_j or j >= self.last_j + self.stride:
             self.publish_from(j)

@@ -221,18 +221,20 @@ class SimNode(Node):
     # -- the loop -----------------------------------------------------------------------
     def _publish(self, k: int, x: tuple[float, float, float], y: tuple[float, float, float]
                  ) -> None:
+        """Sample k: ``joint_states`` first (the loop's critical path), then ``/clock``
+        (lockstep) and ``sim/ground_truth``."""
         stamp = self.epoch_ns + k * self.dt_ns
-        if self.pub_clock is not None:
-            self._clock_msg.clock = C.ns_to_time(stamp)
-            self.pub_clock.publish(self._clock_msg)
-            self._set_clock(self._clock_msg)
-        t = k * self.plant.dt
         a = self.cfg.params.A
         C.make_state(stamp, self.joint, y[0], y[1], C.force_from_pressure(a, y[2]),
                      self._state_msg)
         self._pub_ns[k & 1023] = time.monotonic_ns()
         self.pub_state.publish(self._state_msg)
         self.published += 1
+        if self.pub_clock is not None:
+            self._clock_msg.clock = self._state_msg.header.stamp
+            self.pub_clock.publish(self._clock_msg)
+            self._set_clock(self._clock_msg)
+        t = k * self.plant.dt
         mL = self.cfg.load.amplitude(t)
         C.make_signals(stamp, C.GROUND_TRUTH_SIGNALS,
                        [x[0], x[1], x[2], mL, self.plant.tau_l(t, x[0])], self._truth_msg)
