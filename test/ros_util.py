@@ -39,6 +39,15 @@ MODULES = {
 }
 
 
+def eha_run_cmd(*args: str) -> list[str]:
+    """``eha run ARGS`` as a subprocess command, without the recorder when it can be
+    switched off (these tests are about the three control nodes)."""
+    from eha_control.bringup import build_parser
+
+    extra = ['--no-record'] if '--no-record' in build_parser().format_help() else []
+    return [sys.executable, '-m', 'eha_control.cli', 'run', *args, *extra]
+
+
 def ros_env(domain: int) -> dict[str, str]:
     """Environment for a child process in ``domain`` (10-29 here), localhost discovery."""
     assert 10 <= domain <= 29, 'ROS tests use ROS_DOMAIN_ID 10-29 on this machine'

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from ros_util import (MODULES, REPO, STABLE_SETS, Listener, params_with, ros_env, start_nodes,
-                      stop_all, write_params)
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd, params_with, ros_env,
+                      start_nodes, stop_all, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -65,8 +64,8 @@ def test_eha_run_lockstep_json_matches_offline_metrics(tmp_path):
     values = params_with(SETS)
     ref = offline.simulate(values, DURATION, delay=1).metrics
     pf = write_params(tmp_path / 'p.yaml', values)
-    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
-                        '--mode', 'lockstep', '--duration', str(DURATION), '--json'],
+    r = subprocess.run(eha_run_cmd('--params', str(pf), '--mode', 'lockstep',
+                                   '--duration', str(DURATION), '--json'),
                        env=ros_env(23), cwd=REPO, capture_output=True, text=True, timeout=150)
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads(r.stdout)

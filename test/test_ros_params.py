@@ -10,7 +10,8 @@ import time
 
 import pytest
 
-from ros_util import PAPER, REPO, Listener, NodeProcess, params_with, ros_env, write_params
+from ros_util import (PAPER, REPO, Listener, NodeProcess, eha_run_cmd, params_with, ros_env,
+                      write_params)
 
 pytest.importorskip('rclpy')
 
@@ -91,8 +92,8 @@ def test_live_changes_are_checked(tmp_path):
 
 def test_bringup_rejects_a_bad_set_before_starting_anything():
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(PAPER),
-                        '--set', 'eha_controller.K1=-3.0'], env=ros_env(DOMAIN), cwd=REPO,
+    r = subprocess.run(eha_run_cmd('--params', str(PAPER), '--set', 'eha_controller.K1=-3.0'),
+                       env=ros_env(DOMAIN), cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stderr
     assert 'eha_controller.K1' in r.stderr and '(0, inf]' in r.stderr

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
-from ros_util import MODULES, REPO, STABLE_SETS, Listener, params_with, ros_env, start_nodes
-from ros_util import write_params
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd, params_with, ros_env,
+                      start_nodes, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -42,8 +41,8 @@ def test_sigint_while_running_exits_zero_quickly(tmp_path):
 
 def test_interrupted_bringup_stops_its_nodes(tmp_path):
     pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
-    proc = subprocess.Popen([sys.executable, '-m', 'eha_control.cli', 'run', '--params',
-                             str(pf), '--duration', '60', '--log-dir', str(tmp_path / 'logs')],
+    proc = subprocess.Popen(eha_run_cmd('--params', str(pf), '--duration', '60',
+                                        '--log-dir', str(tmp_path / 'logs')),
                             env=ros_env(26), cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
         seen = ''
