@@ -69,7 +69,8 @@ def ros_arg(node: str, name: str, value: Any) -> list[str]:
 
 
 def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, duration: float,
-                  summary_file: Path, monitors: int = 1) -> list[ProcessSpec]:
+                  summary_file: Path, monitors: int = 1, record: Path | None = None,
+                  params_file: Path | None = None) -> list[ProcessSpec]:
     """The node processes; ``overrides`` are the values given on the command line."""
     specs = [
         ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node'),
@@ -81,6 +82,17 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         s.ros_args += ros_arg(s.name, 'use_sim_time', lockstep)
         for name, value in sorted(overrides.get(s.name, {}).items()):
             s.ros_args += ros_arg(s.name, name, value)
+    # --- eha_recorder (issue 4, eha_control.recording): one more process; the sim waits
+    # for its sim/ground_truth subscription, so the bag holds the run from sample 0.
+    if record is not None:
+        from eha_control import recording
+
+        specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
+                                 recording.RECORDER_MODULE,
+                                 recording.recorder_args(record, params_file),
+                                 subscribes_ground_truth=True))
+        watchers += 1
+    # --- end eha_recorder
     sim = specs[0]
     sim.ros_args += ros_arg('eha_sim', 'duration', float(duration))
     sim.ros_args += ros_arg('eha_sim', 'summary_file', str(summary_file))
@@ -237,6 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
                     'temporary directory, removed after a clean run)')
     ap.add_argument('--verbose', '-v', action='store_true',
                     help="show the nodes' log output on stderr as it comes")
+    from eha_control import recording  # --- eha_recorder (issue 4): --bag DIR, --no-record
+
+    recording.add_arguments(ap)
     return ap
 
 
@@ -299,6 +314,15 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         print('eha run: eha_sim.rate_hz and eha_controller.rate_hz differ', file=err)
         return 2
     lockstep = opts.mode == 'lockstep'
+    # --- eha_recorder (issue 4): where the bag goes (None with --no-record)
+    from eha_control import recording
+
+    try:
+        bag = recording.bag_dir(opts)
+    except ValueError as exc:
+        print(f'eha run: {exc}', file=err)
+        return 2
+    # --- end eha_recorder
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if not os.environ.get('ROS_DOMAIN_ID'):
         os.environ['ROS_DOMAIN_ID'] = str(choose_domain_id())
@@ -309,11 +333,13 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     summary_file = log_dir / 'sim_summary.json'
     summary_file.unlink(missing_ok=True)
     specs = process_specs(overrides, lockstep=lockstep, duration=opts.duration,
-                          summary_file=summary_file)
+                          summary_file=summary_file, record=bag, params_file=params_file)
     timeout = opts.timeout or (opts.duration + 60.0 if not lockstep
                                else 30.0 + 10.0 * opts.duration)
     print(f'eha run: {opts.mode}, {opts.duration:g} s, params {params_file}, '
           f'ROS_DOMAIN_ID={domain}, logs {log_dir}', file=err)
+    if bag is not None:  # --- eha_recorder (issue 4)
+        print(f'eha run: recording to {bag}', file=err)
 
     monitor = Monitor(domain, rate)
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -393,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     result['cpu_percent'] = {n: (100.0 * c / wall if c is not None and wall > 0 else None)
                              for n, c in cpu.items()}
     result['exit_codes'] = codes
+    if bag is not None:  # --- eha_recorder (issue 4): report of the bag, paths printed
+        result.update(recording.finish(bag, params_file, err))
     if opts.json:
         print(json.dumps(result, indent=1))
     rms = result.get('rms_e1_m')

@@ -21,7 +21,8 @@ Latency: ``latency_stamp_to_command_s`` is the receive time of ``valve_command``
 minus its stamp (= the stamp of the state it answers); it needs stamps and the recorder on
 the same clock, so it is null in lockstep (simulated-time stamps).  ``latency_state_to_command_s``
 is the receive time of the command minus that of its state, both on the recorder's clock:
-valid in every mode.  A command is *late* when that exceeds one sample period.
+valid in every mode.  A command is *late* when that exceeds one sample period (realtime
+only: in lockstep the sim waits for every command, so ``late_commands`` is null).
 
 The limits used for ``saturation_s`` / ``stable`` (``i_max``, position range) come from the
 params YAML the recorder stored in the bag (``eha.params_yaml``), else ``--params``, else the
@@ -236,7 +237,8 @@ def load_run(path: str | Path, *, params_file: str | None = None,
     no_cmd = [s for s in stamps if s not in cmd]
     lat_state_cmd = [(cmd[s][0] - state[s][0]) * 1e-9 for s in stamps if s in cmd]
     lat_stamp_cmd = None if sim_time else [(rx - s) * 1e-9 for s, (rx, _) in cmd.items()]
-    late = sum(1 for v in lat_state_cmd if v > dt_ns * 1e-9)
+    # in lockstep the sim waits for every command: being slower than a period is not late
+    late = None if sim_time else sum(1 for v in lat_state_cmd if v > dt_ns * 1e-9)
     rx_times = [state[s][0] for s in stamps]
     wall_span = (max(rx_times) - min(rx_times)) * 1e-9 if rx_times else 0.0
     stamp_span = float(stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else 0.0
@@ -300,7 +302,7 @@ def load_run(path: str | Path, *, params_file: str | None = None,
             'duplicate_samples': duplicates,
             'samples_without_command': len(no_cmd),
             'late_commands': late,
-            'late_threshold_s': dt_ns * 1e-9,
+            'late_threshold_s': None if sim_time else dt_ns * 1e-9,
         },
         'loop_rate_hz': (len(stamps) - 1) / stamp_span if stamp_span > 0 else None,
         'nominal_rate_hz': rate_param,
@@ -365,9 +367,11 @@ def _title(path: Path, m: dict[str, Any]) -> str:
     if m.get('mL_settle_s') is not None:
         parts.append(f"mL settles {m['mL_settle_s']:.3f} s")
     gaps = m['gaps']
+    late = (f", {gaps['late_commands']} late commands" if gaps['late_commands'] is not None
+            else '')
     head = (f"{path.name}: {m['mode']}, {m['samples_used']} samples, "
-            f"{'stable' if m['stable'] else 'UNSTABLE'}, {gaps['missing_samples']} missing / "
-            f"{gaps['late_commands']} late")
+            f"{'stable' if m['stable'] else 'UNSTABLE'}, {gaps['missing_samples']} missing "
+            f'samples{late}')
     return head + '\n' + ', '.join(parts)
 
 
@@ -456,8 +460,10 @@ def main(argv: list[str] | None = None) -> int:
         if lat:
             print(f", state->command p50 {lat['p50'] * 1e3:.3f} ms p99 "
                   f"{lat['p99'] * 1e3:.3f} ms", end='')
+        late = (f"{g['late_commands']} late" if g['late_commands'] is not None
+                else 'lateness n/a in lockstep')
         print(f"; {g['missing_samples']} missing samples, {g['samples_without_command']} "
-              f"without command, {g['late_commands']} late")
+              f'without command, {late}')
         for topic, n in m['message_counts'].items():
             print(f'  {topic:<32} {n}')
         print(f"  metrics: {m['metrics_json']}")

@@ -131,3 +131,32 @@ def test_signal_mid_run_leaves_a_complete_bag(tmp_path: Path, procs: Procs, sig:
             # everything received in the recording window is there: no hole in the sequence
             assert all(b - a == 1_000_000 for a, b in zip(ns_, ns_[1:]))
     assert 'closed' in (tmp_path / 'rec.log').read_text()
+
+
+def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: Path):
+    """``eha run`` starts the recorder too; its report of the bag equals ``eha sim``."""
+    import json
+    import subprocess
+    import sys
+
+    from eha_control.offline import simulate
+    from eha_control.params import config_path, load_params
+
+    env = ros_env(DOMAINS[0])
+    bag = tmp_path / 'bag'
+    p = subprocess.run(
+        [sys.executable, '-m', 'eha_control.cli', 'run', '--mode', 'lockstep', '--duration',
+         '0.5', '--bag', str(bag), '--json'], env=env, capture_output=True, text=True,
+        timeout=150, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    result = json.loads(p.stdout)
+    assert result['bag'] == str(bag)
+    assert f'recording to {bag}' in p.stderr and 'figure' in p.stderr
+    m = json.loads(Path(result['report_json']).read_text())
+    assert Path(result['report_png']).is_file()
+    assert m['bag_intact'] and m['mode'].startswith('lockstep')
+    assert m['gaps']['missing_samples'] == 0 and m['gaps']['samples_without_command'] == 0
+    offline = simulate(load_params(config_path('eha.yaml')), 0.5, delay=1).metrics
+    assert m['samples'] == offline['samples']
+    assert m['rms_e1_m'] == pytest.approx(offline['rms_e1_m'], rel=1e-6)
+    assert m['peak_abs_u_A'] == pytest.approx(offline['peak_abs_u_A'], rel=1e-6)

@@ -104,7 +104,8 @@ def test_lockstep_bag_gives_the_offline_metrics(tmp_path: Path, run):
     assert m['mL_settle_s'] == res.metrics['mL_settle_s']
     assert m['mode'].startswith('lockstep')
     assert m['params_source'].startswith('bag custom_data')
-    assert m['gaps']['missing_samples'] == 0 and m['gaps']['late_commands'] == 0
+    assert m['gaps']['missing_samples'] == 0
+    assert m['gaps']['late_commands'] is None  # lockstep: the sim waits for every command
     assert m['latency_stamp_to_command_s'] is None  # simulated-time stamps
     assert m['latency_state_to_command_s']['p50'] == pytest.approx(0.2e-3)
     assert m['loop_rate_hz'] == pytest.approx(1000.0)
