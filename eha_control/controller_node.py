@@ -123,6 +123,9 @@ class ControllerNode(Node):
                                                 self._on_reference, C.REFERENCE.qos())
         self.sub_state = self.create_subscription(C.JOINT_STATES.type, C.JOINT_STATES.name,
                                                   self._on_state, C.JOINT_STATES.qos())
+        self._set_clock = None
+        if self.lockstep:
+            self._clock_from_states()
         self._cmd_msg = C.JointState()
         self._sig_msg = C.JointState()
         self._last_u = 0.0
@@ -131,6 +134,19 @@ class ControllerNode(Node):
             f'{"lockstep" if self.lockstep else "realtime"}: design {cfg.design}, observer '
             f'{"on" if cfg.observer else "off"}, delay_comp {cfg.delay_comp}, reference lead '
             f'{self.lead_ns * 1e-6:g} ms')
+
+    def _clock_from_states(self) -> None:
+        """Lockstep: the sim stamps each sample with the /clock tick it publishes right after
+        it, so the node clock is set from the state stamps instead of a /clock reader of its
+        own (one reader less per tick on the loop's critical path; rclpy 7.1.6 has no public
+        switch for the time source's subscription)."""
+        ts = self._time_source
+        sub = getattr(ts, '_clock_sub', None)
+        if sub is not None:
+            self.destroy_subscription(sub)
+            ts._clock_sub = None  # noqa: SLF001
+        self._set_clock = ts.clock_callback
+        self._clock_msg = C.Clock()
 
     def _build(self) -> None:
         cfg = P.controller_config(self.values)
@@ -178,6 +194,9 @@ class ControllerNode(Node):
             if stamp == self.last_stamp and not self.pending:
                 self.pub_cmd.publish(self._cmd_msg)  # re-published sample: same answer
             return
+        if self._set_clock is not None:
+            self._clock_msg.clock = msg.header.stamp
+            self._set_clock(self._clock_msg)
         if self.origin_ns is None:
             self.origin_ns = stamp
         self.pending.append((stamp, y1, y2, force))
