@@ -341,10 +341,16 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     if bag is not None:  # --- eha_recorder (issue 4)
         print(f'eha run: recording to {bag}', file=err)
 
+    def on_term(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt  # SIGTERM/SIGHUP: stop the nodes as for Ctrl-C
+
+    old_handlers = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)}
     monitor = Monitor(domain, rate)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs: dict[str, Any] = {}
     cpu: dict[str, float | None] = {}
+    cpu0: dict[str, float | None] = {}  #: CPU time when the first sample arrived
+    t_first: float | None = None
     status = 'incomplete'
     t_start = time.monotonic()
     try:
@@ -380,6 +386,9 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                 status = 'complete'
                 break
             count, rms = monitor.progress()
+            if count and t_first is None:
+                t_first = now
+                cpu0 = {n: _cpu_s(p.pid) for n, p in procs.items()}
             if count > last_count:
                 last_progress = now
             if now - last_print >= 1.0:
@@ -402,11 +411,13 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     finally:
         for n, p in procs.items():
             cpu[n] = _cpu_s(p.pid)
-        wall = time.monotonic() - t_start
+        wall = time.monotonic() - (t_first if t_first is not None else t_start)
         _stop(procs)
         for f in logs.values():
             f.close()
         monitor.close()
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
 
     codes = {n: p.returncode for n, p in procs.items()}
     failed = {n: c for n, c in codes.items() if c != 0}
@@ -416,8 +427,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     result = _metrics(monitor, values, opts.duration, rate, summary_file)
     result['mode'] = opts.mode
     result['status'] = status
-    result['cpu_percent'] = {n: (100.0 * c / wall if c is not None and wall > 0 else None)
-                             for n, c in cpu.items()}
+    # CPU of each node process while samples flowed (from /proc), % of one core
+    result['cpu_percent'] = {
+        n: (100.0 * (c - (cpu0.get(n) or 0.0)) / wall if c is not None and wall > 0 else None)
+        for n, c in cpu.items()}
     result['exit_codes'] = codes
     if bag is not None:  # --- eha_recorder (issue 4): report of the bag, paths printed
         result.update(recording.finish(bag, params_file, err))
