@@ -34,6 +34,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
@@ -105,7 +106,11 @@ class RecorderNode(Node):
                 msg = f"parameter eha_recorder.params_file: cannot read {p['params_file']}: {err}"
                 raise ValueError(msg) from None
         out.parent.mkdir(parents=True, exist_ok=True)
-        self.bag = BagWriter(out, chunk_bytes=int(p['chunk_bytes']), custom_data=custom)
+        try:
+            self.bag = BagWriter(out, chunk_bytes=int(p['chunk_bytes']), custom_data=custom)
+        except BagError as err:
+            msg = f'parameter eha_recorder.output_dir = {str(out)!r}: {err}'
+            raise BagError(msg) from None
         self.bag_path = out
         sim = bool(self.get_parameter('use_sim_time').value)
         clock = self.get_clock()
@@ -172,8 +177,8 @@ def main(args: list[str] | None = None) -> None:
     try:
         try:
             node = RecorderNode()
-        except (ValueError, BagError) as err:
-            rclpy.logging.get_logger('eha_recorder').fatal(str(err))
+        except (ValueError, BagError, ParameterException) as err:
+            rclpy.logging.get_logger('eha_recorder').fatal(f'invalid configuration: {err}')
             code = 2
             return
         executor = EventsExecutor()

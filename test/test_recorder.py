@@ -160,3 +160,30 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     assert m['samples'] == offline['samples']
     assert m['rms_e1_m'] == pytest.approx(offline['rms_e1_m'], rel=1e-6)
     assert m['peak_abs_u_A'] == pytest.approx(offline['peak_abs_u_A'], rel=1e-6)
+
+
+@pytest.mark.parametrize('param, text', [
+    ('chunk_bytes:=5', 'chunk_bytes'),
+    ('topics:=[nope]', "unknown topic(s) ['nope']"),
+])
+def test_bad_parameter_is_a_fatal_start_up_error(tmp_path: Path, param: str, text: str):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
+                        '-p', f'output_dir:={tmp_path / "bag"}', '-p', param],
+                       env=ros_env(DOMAINS[1]), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    assert text in p.stderr
+    assert not (tmp_path / 'bag').exists()
+
+
+def test_existing_output_dir_is_refused(tmp_path: Path):
+    import subprocess
+    import sys
+
+    (tmp_path / 'bag').mkdir()
+    p = subprocess.run([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
+                        '-p', f'output_dir:={tmp_path / "bag"}'],
+                       env=ros_env(DOMAINS[1]), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and 'eha_recorder.output_dir' in p.stderr
