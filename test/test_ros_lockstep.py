@@ -27,8 +27,14 @@ def test_the_test_configuration_is_stable_offline():
     assert r.metrics['rms_e1_m'] < 3e-3
 
 
-def test_lockstep_run_equals_offline_simulate(tmp_path):
-    values = params_with(SETS)
+@pytest.mark.parametrize('extra,atol', [((), 1e-9), (('eha_controller.lead_s=0.0005',), 1e-7)],
+                         ids=['on-grid', 'off-grid-lead'])
+def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol):
+    # on the grid the wire carries the offline reference values: equal to 1e-9 m (in fact to
+    # rounding).  An off-grid lead makes the controller extrapolate the grid point before the
+    # needed time (Taylor, 3rd order, ~1e-12 m of reference error) where offline evaluates
+    # the profile exactly; the closed loop carries that to ~2e-8 m over a second.
+    values = params_with(SETS + extra)
     ref = offline.simulate(values, DURATION, delay=1)
     n = len(ref.t)
     pf = write_params(tmp_path / 'p.yaml', values)
@@ -51,11 +57,12 @@ def test_lockstep_run_equals_offline_simulate(tmp_path):
         x1[k] = m.position[0]
     assert sorted(x1) == list(range(n)), 'every sample exactly once (ground truth is deep)'
     got = np.array([x1[k] for k in range(n)])
-    np.testing.assert_allclose(got, ref.x[:, 0], rtol=0.0, atol=1e-9)
+    np.testing.assert_allclose(got, ref.x[:, 0], rtol=0.0, atol=atol)
     # the controller's side too: the command sequence is the offline one
     u = {C.time_to_ns(m.header.stamp) // dt_ns: m.position[5] for m in ctrl}
     ks = sorted(k for k in u if k < n)
-    np.testing.assert_allclose([u[k] for k in ks], ref.u[ks], rtol=0.0, atol=1e-9)
+    np.testing.assert_allclose([u[k] for k in ks], ref.u[ks], rtol=0.0, atol=1e-9 if atol <= 1e-9
+                               else 1e-5)
     summary = json.loads((tmp_path / 'summary.json').read_text())
     assert summary['samples'] == n and summary['lost_commands'] == 0
 
