@@ -50,7 +50,11 @@ class ProcessSpec:
     subscribes_ground_truth: bool = False  #: the sim waits for it before sample 0
 
     def command(self, params_file: Path) -> list[str]:
-        exe = shutil.which(self.executable)
+        """The console script installed with this interpreter (else the one on PATH), else
+        ``python -m``: the way ``ros2 run`` would start it."""
+        here = Path(sys.executable).parent / self.executable
+        exe = str(here) if here.is_file() and os.access(here, os.X_OK) else shutil.which(
+            self.executable)
         head = [exe] if exe else [sys.executable, '-m', self.module]
         return [*head, '--ros-args', '--params-file', str(params_file), *self.ros_args]
 
