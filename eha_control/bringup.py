@@ -152,7 +152,9 @@ class Monitor:
         self.truth: dict[int, tuple[float, float]] = {}  #: stamp -> (x1, mL), unjoined
         self.ctrl: dict[int, tuple[float, float, float]] = {}  #: stamp -> (x1d, u, mL_hat)
         self.rows: list[tuple[int, float, float, float, float, float]] = []
-        self.truth_count = 0
+        self.truth_count = 0  #: distinct samples (a re-published sample counts once)
+        self.truth_last: int | None = None
+        self.joined_last: int | None = None
         self.first_stamp: int | None = None
         self.sum_sq = 0.0
         self.n_sq = 0
@@ -177,6 +179,8 @@ class Monitor:
         if self.first_stamp is None:
             self.first_stamp = stamp
         self.rows.append((stamp, x1, x1d, u, mL, mL_hat))
+        if self.joined_last is None or stamp > self.joined_last:
+            self.joined_last = stamp
         if (stamp - self.first_stamp) >= 0.1e9:
             e = x1 - x1d
             self.sum_sq += e * e
@@ -186,7 +190,9 @@ class Monitor:
         stamp = self.C.time_to_ns(msg.header.stamp)
         x1, mL = msg.position[0], msg.position[3]
         with self.lock:
-            self.truth_count += 1
+            if self.truth_last is None or stamp > self.truth_last:
+                self.truth_count += 1
+                self.truth_last = stamp
             c = self.ctrl.pop(stamp, None)
             if c is None:
                 self.truth[stamp] = (x1, mL)
@@ -207,6 +213,11 @@ class Monitor:
         with self.lock:
             rms = math.sqrt(self.sum_sq / self.n_sq) if self.n_sq else None
             return self.truth_count, rms
+
+    def caught_up(self, n: int) -> bool:
+        """``n`` samples seen and the newest one joined with its controller_state."""
+        with self.lock:
+            return self.truth_count >= n and self.joined_last == self.truth_last
 
     def arrays(self) -> dict[str, Any]:
         import numpy as np
@@ -384,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
             if summary_file.exists():
                 # the sim is done; give the monitor a moment for the last messages
                 end = now + 2.0
-                while time.monotonic() < end and monitor.progress()[0] < n_expected:
+                while time.monotonic() < end and not monitor.caught_up(n_expected):
                     time.sleep(0.05)
                 time.sleep(0.2)
                 status = 'complete'
