@@ -195,6 +195,16 @@ class Listener:
             time.sleep(0.05)
         return self.get(name)
 
+    def wait_until(self, name: str, done: Any, timeout: float) -> list[Any]:
+        """Messages of ``name`` once ``done(messages)`` is true (or at the timeout)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            got = self.get(name)
+            if done(got):
+                return got
+            time.sleep(0.05)
+        return self.get(name)
+
     def close(self) -> None:
         import rclpy
 

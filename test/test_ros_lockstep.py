@@ -44,8 +44,13 @@ def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol):
         procs = start_nodes(MODULES, 22, pf, tmp_path, lockstep=True,
                             extra={'eha_sim': sim_args})
         try:
-            truth = lis.wait_for(C.GROUND_TRUTH.name, n, timeout=90.0)
-            ctrl = lis.wait_for(C.CONTROLLER_STATE.name, n - 1, timeout=10.0)
+            last_ns = (n - 1) * round(1e9 / values['eha_sim']['rate_hz'])
+
+            def has_last(msgs):  # the handshake re-publishes sample 0: count stamps
+                return any(C.time_to_ns(m.header.stamp) == last_ns for m in msgs)
+
+            truth = lis.wait_until(C.GROUND_TRUTH.name, has_last, timeout=90.0)
+            ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_last, timeout=10.0)
         finally:
             codes = stop_all(procs)
     assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
