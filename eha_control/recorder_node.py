@@ -34,6 +34,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -123,7 +124,9 @@ class RecorderNode(Node):
             sub = self.create_subscription(topic.type, topic.name, self._callback(topic), qos,
                                            raw=True)
             self._subs.append(sub)
-        self._flush_timer = self.create_timer(float(p['flush_period_s']), self.bag.flush)
+        # steady clock: the flush must not depend on /clock (use_sim_time) ever arriving
+        self._flush_timer = self.create_timer(float(p['flush_period_s']), self.bag.flush,
+                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.started = time.monotonic()
         self.get_logger().info(
             f'recording {len(self.topics)} topics to {out} (chunk {p["chunk_bytes"]} B, '
