@@ -58,17 +58,25 @@ class SensorNoiseConfig:
 class SensorNoise:
     """Seeded per-sample noise; one draw of three normals per sample, always in that order."""
 
+    BLOCK = 1024  #: samples of noise drawn at once (the stream is the same as one by one)
+
     def __init__(self, cfg: SensorNoiseConfig) -> None:
         self.cfg = cfg
         self._rng = np.random.default_rng(cfg.seed)
         self._sigma = cfg.sigma
+        self._block: list[list[float]] = []
+        self._i = self.BLOCK
 
     def measure(self, x1: float, x2: float, x3: float) -> tuple[float, float, float]:
         if not self.cfg.enabled:
             return (x1, x2, x3)
-        n = self._rng.standard_normal(3)
+        if self._i >= self.BLOCK:
+            self._block = self._rng.standard_normal((self.BLOCK, 3)).tolist()
+            self._i = 0
+        n = self._block[self._i]
+        self._i += 1
         s = self._sigma
-        return (x1 + s[0] * float(n[0]), x2 + s[1] * float(n[1]), x3 + s[2] * float(n[2]))
+        return (x1 + s[0] * n[0], x2 + s[1] * n[1], x3 + s[2] * n[2])
 
 
 @dataclass(frozen=True)
@@ -109,16 +117,45 @@ class Plant:
         return self.noise.measure(*self.x)
 
     def advance(self, u: float) -> tuple[float, float, float]:
-        """Integrate one sample period with current ``u`` [A] (limited to +-i_max)."""
+        """Integrate one sample period with current ``u`` [A] (limited to +-i_max).
+
+        The substeps are ``ETDIntegrator.step`` written out with local variables (the hot
+        loop of every simulation); ``test_plant.py`` checks it equals the plain step exactly.
+        """
         lim = self.cfg.i_max
         u = lim if u > lim else (-lim if u < -lim else u)
         x1, x2, x3 = self.x
-        t0, h, step, tau, ps = self.t, self.h, self._integ.step, self.tau_l, self.cfg.params.Ps
+        integ = self._integ
+        (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = integ._e
+        (p00, p01), (p10, p11), (p20, p21) = integ._p1
+        (q00, q01), (q10, q11), (q20, q21) = integ._p2
+        inv_m, g, ps, d = integ._inv_m, integ._g, integ._ps, self._d
+        load = self._load
+        mL, case2 = load.mL, load.case == 2
+        w = 2.0 * math.pi * load.mod_freq_hz
+        t0, h = self.t, self.h
         s = -1.0 if u < 0.0 else 1.0
+        sin, sqrt = math.sin, math.sqrt
+        clamped = 0
         for i in range(self.substeps):
-            x1, x2, x3 = step(t0 + i * h, x1, x2, x3, u, tau)
+            t = t0 + i * h
+            amp = mL * (1.0 + sin(w * t)) if case2 else mL
+            n2 = -amp * sin(d * x1) * inv_m
+            arg = ps - s * x3
+            n3 = g * sqrt(arg) * u if arg > 0.0 else 0.0
+            a1 = e00 * x1 + e01 * x2 + e02 * x3 + p00 * n2 + p01 * n3
+            a2 = e10 * x1 + e11 * x2 + e12 * x3 + p10 * n2 + p11 * n3
+            a3 = e20 * x1 + e21 * x2 + e22 * x3 + p20 * n2 + p21 * n3
+            amp = mL * (1.0 + sin(w * (t + h))) if case2 else mL
+            d2 = -amp * sin(d * a1) * inv_m - n2
+            arg = ps - s * a3
+            d3 = (g * sqrt(arg) * u if arg > 0.0 else 0.0) - n3
+            x1 = a1 + q00 * d2 + q01 * d3
+            x2 = a2 + q10 * d2 + q11 * d3
+            x3 = a3 + q20 * d2 + q21 * d3
             if ps - s * x3 <= 0.0:
-                self.root_clamped += 1
+                clamped += 1
+        self.root_clamped += clamped
         self.k += 1
         self.x = (x1, x2, x3)
         return self.x
