@@ -26,11 +26,13 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from eha_control import params as P
 from eha_control.controller import Controller
-from eha_control.ros_params import Throttle, declare_schema, guard_live_changes, run_node
+from eha_control.ros_params import (Throttle, declare_schema, diagnostic_array,
+                                    guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 
 __all__ = ['ControllerNode', 'ReferenceBuffer', 'main']
@@ -126,6 +128,11 @@ class ControllerNode(Node):
         self._set_clock = None
         if self.lockstep:
             self._clock_from_states()
+        self.failures = 0
+        self.pub_diag = self.create_publisher(C.DIAGNOSTICS.type, C.DIAGNOSTICS.name,
+                                              C.DIAGNOSTICS.qos())
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._cmd_msg = C.JointState()
         self._sig_msg = C.JointState()
         self._last_u = 0.0
@@ -147,6 +154,14 @@ class ControllerNode(Node):
             ts._clock_sub = None  # noqa: SLF001
         self._set_clock = ts.clock_callback
         self._clock_msg = C.Clock()
+
+    def _publish_diagnostics(self) -> None:
+        values = {'samples': self.processed, 'dropped_no_reference': self.dropped,
+                  'step_failures': self.failures, 'waiting': len(self.pending),
+                  'last_stamp_ns': self.last_stamp}
+        self.pub_diag.publish(diagnostic_array(
+            self, 'running' if self.processed else 'waiting for joint_states', values,
+            ok=not (self.dropped or self.failures)))
 
     def _build(self) -> None:
         cfg = P.controller_config(self.values)
@@ -238,6 +253,7 @@ class ControllerNode(Node):
             u = self.ctrl.step(t, y1, y2, y3, ref)
         except (ArithmeticError, ValueError) as exc:  # a diverged state (inf, nan)
             u = 0.0
+            self.failures += 1
             if self.throttle('t5'):
                 self.get_logger().error(f'controller step failed at {stamp * 1e-9:.4f} s '
                                         f'({exc!r}): sending 0 A')

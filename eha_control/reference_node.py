@@ -29,12 +29,13 @@ from collections.abc import Sequence
 from typing import Any
 
 from builtin_interfaces.msg import Duration
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectoryPoint
 
 from eha_control import params as P
-from eha_control.ros_params import Extra, declare_extras, declare_schema, guard_live_changes
-from eha_control.ros_params import run_node
+from eha_control.ros_params import (Extra, declare_extras, declare_schema, diagnostic_array,
+                                    guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 
 __all__ = ['ReferenceNode', 'main']
@@ -64,6 +65,15 @@ class ReferenceNode(Node):
         guard_live_changes(self, SECTION, self._apply)
         self.pub = self.create_publisher(C.REFERENCE.type, C.REFERENCE.name, C.REFERENCE.qos())
         self._alloc(v['preview'])
+        self.published = 0
+        self.pub_diag = self.create_publisher(C.DIAGNOSTICS.type, C.DIAGNOSTICS.name,
+                                              C.DIAGNOSTICS.qos())
+        self._diag_timer = self.create_timer(
+            1.0, lambda: self.pub_diag.publish(diagnostic_array(
+                self, 'streaming' if self.published else 'waiting for the first sample',
+                {'previews': self.published, 'last_start_sample': self.last_j,
+                 'profile': self.values['profile']})),
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.timer = None
         self.sub_first = None
         if self.lockstep:
@@ -147,6 +157,7 @@ class ReferenceNode(Node):
             pt.effort = [r3]
         self._msg.header.stamp = C.ns_to_time((self.epoch_ns or 0) + j * self.dt_ns)
         self.pub.publish(self._msg)
+        self.published += 1
         self.last_j = j
 
 

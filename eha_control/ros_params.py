@@ -32,6 +32,7 @@ __all__ = [
     'declare_extras',
     'declare_schema',
     'descriptor',
+    'diagnostic_array',
     'param_sources',
     'run_node',
 ]
@@ -77,6 +78,19 @@ class Throttle:
             return False
         self._last[key] = now
         return True
+
+
+def diagnostic_array(node: Any, message: str, values: dict[str, Any], ok: bool = True) -> Any:
+    """A one-status ``DiagnosticArray`` named after the node (for ``/diagnostics``)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    st = DiagnosticStatus(name=f'{node.get_name()}: loop', hardware_id=node.get_name(),
+                          message=message)
+    st.level = DiagnosticStatus.OK if ok else DiagnosticStatus.WARN
+    st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+    arr = DiagnosticArray(status=[st])
+    arr.header.stamp = node.get_clock().now().to_msg()
+    return arr
 
 
 def descriptor(name: str, spec: P.Spec) -> Any:

@@ -40,7 +40,7 @@ from rclpy.node import Node
 
 from eha_control import params as P
 from eha_control.ros_params import (Extra, Throttle, declare_extras, declare_schema,
-                                    guard_live_changes, run_node)
+                                    diagnostic_array, guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 from eha_sim.plant import Plant
 
@@ -397,17 +397,9 @@ class SimNode(Node):
         self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
-        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
-
         s = self.summary()
-        st = DiagnosticStatus(name=f'{self.get_name()}: loop', hardware_id='eha_sim')
-        st.level = DiagnosticStatus.OK if (self.started and not self.lost_commands) else (
-            DiagnosticStatus.WARN)
-        st.message = 'done' if s['done'] else ('running' if self.started else 'waiting')
-        st.values = [KeyValue(key=k, value=str(val)) for k, val in s.items()]
-        arr = C.DiagnosticArray(status=[st])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(arr)
+        message = 'done' if s['done'] else ('running' if self.started else 'waiting')
+        self.pub_diag.publish(diagnostic_array(self, message, s, ok=not self.lost_commands))
 
     def close(self) -> None:
         if self.started and not self._summary_written:

@@ -19,8 +19,9 @@ DOMAIN = 20
 #: node -> (published topics, subscribed topics), in lockstep mode
 EXPECTED = {
     'eha_sim': ({C.JOINT_STATES, C.GROUND_TRUTH, C.DIAGNOSTICS, C.CLOCK}, {C.VALVE_COMMAND}),
-    'eha_controller': ({C.VALVE_COMMAND, C.CONTROLLER_STATE}, {C.JOINT_STATES, C.REFERENCE}),
-    'eha_reference': ({C.REFERENCE}, {C.CLOCK}),
+    'eha_controller': ({C.VALVE_COMMAND, C.CONTROLLER_STATE, C.DIAGNOSTICS},
+                       {C.JOINT_STATES, C.REFERENCE}),
+    'eha_reference': ({C.REFERENCE, C.DIAGNOSTICS}, {C.CLOCK}),
 }
 
 
