@@ -137,7 +137,6 @@ class Monitor:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
-        from rclpy.qos import QoSProfile
         from rclpy.signals import SignalHandlerOptions
 
         from eha_msgs_py import contract as C
@@ -158,17 +157,37 @@ class Monitor:
         self.first_stamp: int | None = None
         self.sum_sq = 0.0
         self.n_sq = 0
-        for topic, cb in ((C.GROUND_TRUTH, self._on_truth),
-                          (C.CONTROLLER_STATE, self._on_ctrl)):
-            q = topic.qos()
-            qos = QoSProfile(history=q.history, depth=1000, reliability=q.reliability,
-                             durability=q.durability)
-            self.node.create_subscription(topic.type, topic.name, cb, qos)
+        # controller_state first; sim/ground_truth only once that one has matched the
+        # controller: the sim starts when it sees our ground-truth subscription, so by then
+        # both are matched and no sample of either topic is missed (volatile durability).
+        self._ctrl_sub = self.node.create_subscription(
+            C.CONTROLLER_STATE.type, C.CONTROLLER_STATE.name, self._on_ctrl,
+            C.CONTROLLER_STATE.qos())
+        self._truth_sub: Any = None
+        self._matched_at: float | None = None
+        self.truth_first: int | None = None
+        self._arm_timer = self.node.create_timer(0.02, self._arm)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = False
         self.thread = threading.Thread(target=self._spin, name='eha-run-monitor', daemon=True)
         self.thread.start()
+
+    def _arm(self) -> None:
+        if self._truth_sub is not None:
+            return
+        if self._ctrl_sub.get_publisher_count() < 1:
+            self._matched_at = None
+            return
+        # our side has matched; give the controller's side (its own discovery of us) time
+        now = time.monotonic()
+        if self._matched_at is None:
+            self._matched_at = now
+        if now - self._matched_at >= 0.5:
+            C = self.C
+            self._truth_sub = self.node.create_subscription(
+                C.GROUND_TRUTH.type, C.GROUND_TRUTH.name, self._on_truth, C.GROUND_TRUTH.qos())
+            self._arm_timer.cancel()
 
     def _spin(self) -> None:
         while not self._stop and self.context.ok():
@@ -177,7 +196,7 @@ class Monitor:
     def _join(self, stamp: int, x1: float, mL: float, x1d: float, u: float, mL_hat: float
               ) -> None:
         if self.first_stamp is None:
-            self.first_stamp = stamp
+            self.first_stamp = self.truth_first if self.truth_first is not None else stamp
         self.rows.append((stamp, x1, x1d, u, mL, mL_hat))
         if self.joined_last is None or stamp > self.joined_last:
             self.joined_last = stamp
@@ -193,6 +212,8 @@ class Monitor:
             if self.truth_last is None or stamp > self.truth_last:
                 self.truth_count += 1
                 self.truth_last = stamp
+                if self.truth_first is None:
+                    self.truth_first = stamp
             c = self.ctrl.pop(stamp, None)
             if c is None:
                 self.truth[stamp] = (x1, mL)
@@ -227,7 +248,7 @@ class Monitor:
         if not rows:
             return {}
         a = np.array(rows, dtype=float)
-        s0 = rows[0][0]
+        s0 = self.truth_first if self.truth_first is not None else rows[0][0]  # sample 0
         k = np.array([round((r[0] - s0) / self.dt_ns) for r in rows])
         return {'k': k, 'x1': a[:, 1], 'x1d': a[:, 2], 'u': a[:, 3], 'mL': a[:, 4],
                 'mL_hat': a[:, 5]}
