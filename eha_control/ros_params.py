@@ -16,7 +16,9 @@ code 2.
 
 from __future__ import annotations
 
+import gc
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -274,6 +276,12 @@ def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None,
         node = factory(args=args)
         executor = EventsExecutor()
         executor.add_node(node)
+        if os.environ.get('EHA_GC_FREEZE', '1') != '0':
+            # everything built so far (modules, node, messages) moves to the permanent
+            # generation: a full collection at 1 kHz then scans only what the loop creates,
+            # instead of a multi-millisecond pause that makes a tick late
+            gc.collect()
+            gc.freeze()
         while rclpy.ok() and not stop and not getattr(node, 'finished', False):
             executor.spin_once(timeout_sec=0.1)
         code = int(getattr(node, 'exit_code', 0))
