@@ -382,6 +382,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
 
     old_handlers = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)}
     monitor = Monitor(domain, rate)
+    import gc
+
+    gc.collect()
+    gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs: dict[str, Any] = {}
     cpu: dict[str, float | None] = {}
