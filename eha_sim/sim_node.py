@@ -85,6 +85,8 @@ class RttHistogram:
 
         cum = np.cumsum(np.frombuffer(self.counts, dtype=np.int64))
         i = int(np.searchsorted(cum, q * self.n))
+        if i >= self.BINS:  # the overflow bin: all we know is the maximum
+            return self.max_ns * 1e-9
         return min((i + 1) * self.BIN_NS, self.max_ns) * 1e-9
 
 

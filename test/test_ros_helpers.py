@@ -1,0 +1,116 @@
+"""The nodes' small pure helpers, without DDS: reference look-up and extrapolation, the RTT
+histogram, descriptor conversion, ``--ros-args`` parsing and the bring-up's ``-p`` rules."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from eha_control import params as P  # noqa: E402
+from eha_control.bringup import choose_domain_id, process_specs, ros_arg  # noqa: E402
+from eha_control.controller_node import ReferenceBuffer  # noqa: E402
+from eha_control.reference import PaperSine  # noqa: E402
+from eha_control.ros_params import Throttle, descriptor, param_sources  # noqa: E402
+from eha_sim.sim_node import RttHistogram  # noqa: E402
+
+DT = 1_000_000
+
+
+def _buffer(ref, start, n):
+    buf = ReferenceBuffer(keep_ns=50 * DT)
+    buf.add([((start + i) * DT, ref.sample((start + i) * 1e-3)) for i in range(n)])
+    return buf
+
+
+def test_exact_points_are_used_as_is():
+    ref = PaperSine()
+    buf = _buffer(ref, 100, 20)
+    assert buf.at(105 * DT, extrapolate=False) == ref.sample(105 * 1e-3)
+
+
+def test_off_grid_is_taylor_from_the_point_before():
+    ref = PaperSine()
+    buf = _buffer(ref, 100, 20)
+    t_ns = 110 * DT + 400_000
+    got = np.array(buf.at(t_ns, extrapolate=False))
+    want = np.array(ref.sample(t_ns * 1e-9))
+    # third order in position; the jerk is held, so the higher derivatives are coarser
+    np.testing.assert_allclose(got[:2], want[:2], rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(got[2:], want[2:], rtol=1e-2)
+    # beyond the newest point: only when extrapolation is allowed (realtime)
+    assert buf.at(125 * DT, extrapolate=False) is None
+    np.testing.assert_allclose(buf.at(120 * DT, extrapolate=True)[:2], ref.sample(0.120)[:2],
+                               rtol=1e-6, atol=1e-9)
+    assert buf.at(99 * DT, extrapolate=True) is None  # nothing at or before
+    assert buf.earliest() == ref.sample(0.100)
+
+
+def test_buffer_stays_bounded():
+    ref = PaperSine()
+    buf = ReferenceBuffer(keep_ns=50 * DT)
+    for j in range(0, 5000, 10):
+        buf.add([((j + i) * DT, ref.sample((j + i) * 1e-3)) for i in range(20)])
+        buf.prune(0)  # no states at all: the newest points still bound it
+    assert len(buf.points) == len(buf.times) < 200
+    assert buf.times == sorted(buf.times)
+
+
+def test_rtt_percentiles():
+    h = RttHistogram()
+    assert h.percentile(0.5) is None
+    for us in range(1, 1001):
+        h.add(us * 1000)
+    assert h.percentile(0.5) == pytest.approx(501e-6)
+    assert h.percentile(0.99) == pytest.approx(991e-6)
+    h.add(int(2e9))  # beyond the histogram: counted, max kept
+    assert h.percentile(1.0) == pytest.approx(2.0)
+
+
+def test_descriptors_carry_ranges_units_and_read_only():
+    specs = P.SCHEMA['eha_controller']
+    d = descriptor('K1', specs['K1'])
+    assert d.floating_point_range[0].from_value == 0.0
+    assert math.isfinite(d.floating_point_range[0].to_value)
+    assert '[1/s]' in d.description and '(0, inf]' in d.description
+    d = descriptor('mu', specs['mu'])
+    assert (d.integer_range[0].from_value, d.integer_range[0].to_value,
+            d.integer_range[0].step) == (1, 15, 2)
+    assert descriptor('rate_hz', specs['rate_hz']).read_only
+    assert not descriptor('design', specs['design']).floating_point_range
+
+
+def test_param_sources():
+    files, cli = param_sources(['prog', '--ros-args', '--params-file', 'a.yaml', '-p',
+                                'eha_sim:seed:=3', '--param', 'noise:=false', '--', '-p',
+                                'x:=1'])
+    assert files == ['a.yaml']
+    assert cli == {'seed': '-p eha_sim:seed:=3', 'noise': '-p noise:=false'}
+
+
+def test_ros_arg_keeps_types():
+    assert ros_arg('eha_controller', 'K1', 100.0) == ['-p', 'eha_controller:K1:=100.0']
+    assert ros_arg('eha_sim', 'max_step', 1e-5) == ['-p', 'eha_sim:max_step:=1e-05']
+    assert ros_arg('eha_sim', 'noise', False) == ['-p', 'eha_sim:noise:=false']
+    assert ros_arg('eha_sim', 'seed', 7) == ['-p', 'eha_sim:seed:=7']
+
+
+def test_process_specs(tmp_path):
+    specs = process_specs({'eha_controller': {'K1': 150.0}, 'eha_sim': {}}, lockstep=True,
+                          duration=2.0, summary_file=tmp_path / 's.json')
+    assert [s.name for s in specs] == ['eha_sim', 'eha_controller', 'eha_reference']
+    cmd = specs[1].command(tmp_path / 'p.yaml')
+    assert cmd[cmd.index('--ros-args'):][:3] == ['--ros-args', '--params-file',
+                                                str(tmp_path / 'p.yaml')]
+    assert 'eha_controller:K1:=150.0' in cmd and 'eha_controller:use_sim_time:=true' in cmd
+    sim = ' '.join(specs[0].ros_args)
+    assert 'eha_sim:duration:=2.0' in sim and 'eha_sim:wait_for_subscribers:=1' in sim
+
+
+def test_domain_and_throttle():
+    assert 1 <= choose_domain_id() <= 100
+    th = Throttle(10.0)
+    assert th('a') and not th('a') and th('b')
