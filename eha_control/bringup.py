@@ -429,6 +429,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
             if count and t_first is None:
                 t_first = now
                 cpu0 = {n: _cpu_s(p.pid) for n, p in procs.items()}
+                cpu0['eha_run'] = _cpu_s(os.getpid())
             if count > last_count:
                 last_progress = now
             if now - last_print >= 1.0:
@@ -451,6 +452,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     finally:
         for n, p in procs.items():
             cpu[n] = _cpu_s(p.pid)
+        cpu['eha_run'] = _cpu_s(os.getpid())  # this process: the monitor (and progress)
         wall = time.monotonic() - (t_first if t_first is not None else t_start)
         _stop(procs)
         for f in logs.values():
