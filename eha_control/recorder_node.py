@@ -6,7 +6,9 @@ an MCAP file through rosbags (ros2msg schemas embedded, so Foxglove and ``ros2 b
 open it).  A topic appears in the bag from its first message.  The log time of a message
 is its receive time on the recorder's clock (system time unless ``use_sim_time``).
 
-Crash safety: SIGINT / SIGTERM close the bag (summary + ``metadata.yaml``).  After SIGKILL
+Crash safety: SIGINT / SIGTERM close the bag (summary + ``metadata.yaml``) once the messages
+already on their way are in (recording goes on until 0.2 s without a message, at most 1 s;
+a second signal closes at once).  After SIGKILL
 ``eha bag repair DIR`` rebuilds it; at most the chunk being filled is lost — a chunk is
 closed every ``chunk_bytes`` or every ``flush_period_s``, whichever comes first.
 
@@ -147,6 +149,20 @@ class RecorderNode(Node):
 
         return cb
 
+    def drain(self, executor: Any, stop: list[int], quiet_s: float = 0.2,
+              max_s: float = 1.0) -> None:
+        """Keep recording what is already on its way until ``quiet_s`` without a message
+        (at most ``max_s``; a second signal ends it at once)."""
+        t_end = time.monotonic() + max_s
+        last, quiet_since = sum(self.bag.counts.values()), time.monotonic()
+        while len(stop) < 2 and time.monotonic() < t_end and rclpy.ok():
+            executor.spin_once(timeout_sec=0.02)
+            n = sum(self.bag.counts.values())
+            if n != last:
+                last, quiet_since = n, time.monotonic()
+            elif time.monotonic() - quiet_since >= quiet_s:
+                break
+
     def done(self) -> bool:
         return self.stop_after_s > 0.0 and time.monotonic() - self.started >= self.stop_after_s
 
@@ -189,6 +205,8 @@ def main(args: list[str] | None = None) -> None:
         # EventsExecutor.spin() without a timeout never fires timers: loop on spin_once.
         while not stop and rclpy.ok() and not node.done():
             executor.spin_once(timeout_sec=0.05)
+        # messages DDS already delivered (e.g. the last commands of a run) go in the bag too
+        node.drain(executor, stop)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -115,9 +115,13 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument('--seconds', type=float, default=10.0)
     ap.add_argument('--topics', type=int, default=3)
-    ap.add_argument('--domain', type=int, default=48)
+    ap.add_argument('--domain', type=int, default=None, help='default: a free one of 30-49')
     args = ap.parse_args()
     topics = ALL[: args.topics]
+    if args.domain is None:
+        from recording_helpers import free_domain
+
+        args.domain = free_domain()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         out = {'cpu': cpu_run(tmp, args.seconds, topics, args.domain),

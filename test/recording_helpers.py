@@ -16,8 +16,38 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 HERE = Path(__file__).resolve().parent
 
-#: this suite's ROS domains (the machine's allowed range is 30-49; other suites use others)
-DOMAINS = (44, 45, 46, 47)
+#: this suite's ROS domain range (other suites here use 10-29)
+DOMAIN_RANGE = range(30, 50)
+
+
+def _bound_udp_ports() -> set[int]:
+    ports: set[int] = set()
+    for f in ('/proc/net/udp', '/proc/net/udp6'):
+        try:
+            lines = Path(f).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            parts = line.split()
+            if len(parts) > 1 and ':' in parts[1]:
+                ports.add(int(parts[1].rsplit(':', 1)[1], 16))
+    return ports
+
+
+def free_domain() -> int:
+    """A domain of ``DOMAIN_RANGE`` whose DDS ports nobody has bound (an ``eha run`` without
+    ROS_DOMAIN_ID picks any free domain, so a fixed one can collide with someone's run)."""
+    bound = _bound_udp_ports()
+    n = len(DOMAIN_RANGE)
+    start = (os.getpid() + int(time.time())) % n
+    for i in range(n):
+        d = DOMAIN_RANGE[(start + i) % n]
+        base = 7400 + 250 * d
+        if not any(p in bound for p in range(base, base + 250)):
+            return d
+    return DOMAIN_RANGE[start]
+
+
 
 
 def ros_env(domain: int) -> dict[str, str]:

@@ -1,4 +1,4 @@
-"""eha bag: chunked writing, lenient scanning, repair — synthetic bags and a SIGKILL'd recorder."""
+"""eha bag: chunked writing, lenient scanning, repair (synthetic bags, a SIGKILL'd recorder)."""
 
 from __future__ import annotations
 
@@ -127,8 +127,8 @@ def test_garbage_is_an_error_not_a_crash(tmp_path: Path):
 def test_recorder_killed_with_sigkill_is_recovered_by_repair(tmp_path: Path):
     pytest.importorskip('rclpy')
     from recording_helpers import (
-        DOMAINS,
         Procs,
+        free_domain,
         namespace,
         read_json_line,
         ros_env,
@@ -140,7 +140,7 @@ def test_recorder_killed_with_sigkill_is_recovered_by_repair(tmp_path: Path):
     procs = Procs()
     chunk = 16384
     try:
-        env, ns, bag = ros_env(DOMAINS[3]), namespace(), tmp_path / 'bag'
+        env, ns, bag = ros_env(free_domain()), namespace(), tmp_path / 'bag'
         rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log',
                              f'chunk_bytes:={chunk}', 'flush_period_s:=0.1')
         pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',

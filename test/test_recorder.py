@@ -12,9 +12,9 @@ pytest.importorskip('rclpy')
 pytest.importorskip('rosbags')
 
 from recording_helpers import (  # noqa: E402
-    DOMAINS,
     Procs,
     bag_counts,
+    free_domain,
     namespace,
     read_json_line,
     ros_env,
@@ -33,7 +33,7 @@ def procs():
 
 
 def test_every_message_at_1khz_on_four_topics_is_in_the_bag(tmp_path: Path, procs: Procs):
-    env, ns, bag = ros_env(DOMAINS[0]), namespace(), tmp_path / 'bag'
+    env, ns, bag = ros_env(free_domain()), namespace(), tmp_path / 'bag'
     rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log')
     pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',
                           '--duration', '3.0', '--topics', TOPICS4)
@@ -58,7 +58,7 @@ def test_bag_reads_back_with_anyreader_mcap_and_rclpy(tmp_path: Path, procs: Pro
 
     from eha_msgs_py import contract as c
 
-    env, ns, bag = ros_env(DOMAINS[1]), namespace(), tmp_path / 'bag'
+    env, ns, bag = ros_env(free_domain()), namespace(), tmp_path / 'bag'
     rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log', 'chunk_bytes:=4096')
     pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',
                           '--duration', '0.5', '--topics', 'joint_states,controller_state')
@@ -106,7 +106,7 @@ def test_bag_reads_back_with_anyreader_mcap_and_rclpy(tmp_path: Path, procs: Pro
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_signal_mid_run_leaves_a_complete_bag(tmp_path: Path, procs: Procs, sig: int):
-    env, ns, bag = ros_env(DOMAINS[2]), namespace(), tmp_path / 'bag'
+    env, ns, bag = ros_env(free_domain()), namespace(), tmp_path / 'bag'
     rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log')
     pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',
                           '--forever', '--topics', 'joint_states,valve_command,controller_state')
@@ -142,7 +142,7 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     from eha_control.offline import simulate
     from eha_control.params import config_path, load_params
 
-    env = ros_env(DOMAINS[0])
+    env = ros_env(free_domain())
     bag = tmp_path / 'bag'
     p = subprocess.run(
         [sys.executable, '-m', 'eha_control.cli', 'run', '--mode', 'lockstep', '--duration',
@@ -155,7 +155,10 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     m = json.loads(Path(result['report_json']).read_text())
     assert Path(result['report_png']).is_file()
     assert m['bag_intact'] and m['mode'].startswith('lockstep')
-    assert m['gaps']['missing_samples'] == 0 and m['gaps']['samples_without_command'] == 0
+    info = {k: result.get(k) for k in ('lost_commands', 'missed_samples', 'status')}
+    assert m['gaps']['missing_samples'] == 0, (m['gaps'], m['message_counts'], info)
+    assert m['gaps']['samples_without_command'] == 0, (m['gaps'], m['message_counts'], info)
+    assert m['gaps']['duplicate_samples'] == 0, (m['gaps'], m['message_counts'], info)
     offline = simulate(load_params(config_path('eha.yaml')), 0.5, delay=1).metrics
     assert m['samples'] == offline['samples']
     assert m['rms_e1_m'] == pytest.approx(offline['rms_e1_m'], rel=1e-6)
@@ -172,7 +175,8 @@ def test_bad_parameter_is_a_fatal_start_up_error(tmp_path: Path, param: str, tex
 
     p = subprocess.run([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
                         '-p', f'output_dir:={tmp_path / "bag"}', '-p', param],
-                       env=ros_env(DOMAINS[1]), capture_output=True, text=True, timeout=60)
+                       env=ros_env(free_domain()), capture_output=True, text=True,
+                       timeout=60)
     assert p.returncode == 2
     assert text in p.stderr
     assert not (tmp_path / 'bag').exists()
@@ -185,5 +189,6 @@ def test_existing_output_dir_is_refused(tmp_path: Path):
     (tmp_path / 'bag').mkdir()
     p = subprocess.run([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
                         '-p', f'output_dir:={tmp_path / "bag"}'],
-                       env=ros_env(DOMAINS[1]), capture_output=True, text=True, timeout=60)
+                       env=ros_env(free_domain()), capture_output=True, text=True,
+                       timeout=60)
     assert p.returncode == 2 and 'eha_recorder.output_dir' in p.stderr
