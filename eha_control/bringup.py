@@ -314,6 +314,18 @@ def _stop(procs: dict[str, subprocess.Popen[bytes]]) -> None:
             time.sleep(0.05)
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM it if ``eha run`` dies without stopping it
+    (SIGKILL, crash), so no node outlives its bring-up (Linux; elsewhere a no-op)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _tail(path: Path, lines: int = 15) -> str:
     try:
         text = path.read_text(encoding='utf-8', errors='replace').splitlines()
@@ -403,7 +415,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                 out = logs[s.name] = (log_dir / f'{s.name}.log').open('wb')
             procs[s.name] = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT
                                              if out is not None else None,
-                                             start_new_session=True)
+                                             start_new_session=True,
+                                             preexec_fn=_die_with_parent)
         n_expected = int(round(opts.duration * rate)) + 1
         last_print = t_start
         last_count = 0
