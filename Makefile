@@ -74,9 +74,12 @@ $(COLCON_STAMP): Makefile
 		echo "warning: could not install colcon (log: $(COLCON_VENV)/pip.log); test_colcon will be skipped" >&2; \
 	fi
 
+# The offline reference run (no ROS), then the three nodes in real time at 1 kHz with the
+# recorder; `eha run` writes the bag and its report (metrics.json, figure.png) and prints the paths.
 demo: venv
-	@mkdir -p runs/demo
-	$(VENV)/bin/eha sim --params config/eha.yaml --case 1 --rate 1000 --delay 1 --plot runs/demo/sim.png --json
+	@rm -rf runs/demo && mkdir -p runs/demo
+	$(VENV)/bin/eha sim --params config/eha.yaml --case 1 --plot runs/demo/offline.png
+	$(VENV)/bin/eha run --params config/eha.yaml --mode realtime --case 1 --duration 5 --bag runs/demo/bag
 
 test: venv colcon-venv
 	$(VPY) -m pytest -q test
