@@ -79,10 +79,10 @@ def render() -> str:
         'Modes, chosen by the standard `use_sim_time` parameter (the same value for every '
         'node):',
         '',
-        '* **realtime** (`use_sim_time: false`): the sim publishes sample k at t_k = epoch + k/rate '
-        'on the wall clock; the command for sample k must arrive before t_{k+1}, else it is '
-        'a *lost command* and the previous current is held (the sim counts these, and samples '
-        'whose tick came a whole period late).  The reference profile starts (t = 0) at the '
+        '* **realtime** (`use_sim_time: false`): the sim publishes sample k at t_k = '
+        'epoch + k/rate on the wall clock; the command for sample k must arrive before '
+        't_{k+1}, else it is a *lost command* and the newest command received is held (the '
+        'sim counts these, and samples whose tick came a whole period late).  The reference profile starts (t = 0) at the '
         'first `joint_states` sample.',
         '* **lockstep** (`use_sim_time: true`): the sim publishes `/clock` (one tick per sample) '
         'and integrates over [t_k, t_{k+1}) only when the command for sample k-1 has arrived; '

@@ -9,8 +9,8 @@ Modes (``use_sim_time``):
 
 * realtime (``use_sim_time: false``): a wall-clock timer at ``rate_hz``.  At tick k the sim
   publishes the precomputed sample k, latches the newest command (it should be the one for
-  sample k-1; if not it is a *lost command* and the previous current is held), integrates
-  over [t_k, t_{k+1}) and measures sample k+1.  A tick that comes late by whole periods
+  sample k-1; if not it is a *lost command* and the newest command received so far is
+  held), integrates over [t_k, t_{k+1}) and measures sample k+1.  A tick that comes late by whole periods
   integrates through the missed samples without publishing them (``missed_samples``).
 * lockstep (``use_sim_time: true``): the sim owns ``/clock`` (one tick per sample) and
   advances over [t_k, t_{k+1}) only once the command for sample k-1 has arrived, so a run is
@@ -289,19 +289,27 @@ class SimNode(Node):
         self._integrate(self._held)
 
     def _latch(self, k: int) -> None:
-        """Realtime: the command for sample k - 1 should be the newest one received."""
+        """Realtime: the command for sample k - 1 should be the newest one received.
+
+        If it is not there, that is a lost command and the newest command received so far
+        is held (zero-order hold of the latest command: a late one is used from the next
+        interval on rather than never)."""
         if k == 0:
             self._held = 0.0
             return
         latest = self._latest
         if latest is not None and latest[0] == k - 1:
             self._held = latest[1]
-        elif self.closed_at is not None:
+            return
+        if latest is not None:
+            self._held = latest[1]
+        if self.closed_at is not None:
             self.lost_commands += 1
             if self.throttle('t4'):
                 self.get_logger().warning(
                     f'no command for sample {k - 1} at t_{k}: holding {self._held:.6g} A '
-                    f'({self.lost_commands} lost)')
+                    f'(from sample {latest[0] if latest else "-"}; '
+                    f'{self.lost_commands} lost)')
 
     @property
     def done(self) -> bool:
