@@ -82,8 +82,8 @@ def render() -> str:
         '* **realtime** (`use_sim_time: false`): the sim publishes sample k at t_k = '
         'epoch + k/rate on the wall clock; the command for sample k must arrive before '
         't_{k+1}, else it is a *lost command* and the newest command received is held (the '
-        'sim counts these, and samples whose tick came a whole period late).  The reference profile starts (t = 0) at the '
-        'first `joint_states` sample.',
+        'sim counts these, and samples whose tick came a whole period late).  The reference '
+        'profile starts (t = 0) at the first `joint_states` sample.',
         '* **lockstep** (`use_sim_time: true`): the sim publishes `/clock` (one tick per sample) '
         'and integrates over [t_k, t_{k+1}) only when the command for sample k-1 has arrived; '
         'the controller waits for the reference point it needs.  A seeded run equals '

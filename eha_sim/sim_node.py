@@ -10,8 +10,9 @@ Modes (``use_sim_time``):
 * realtime (``use_sim_time: false``): a wall-clock timer at ``rate_hz``.  At tick k the sim
   publishes the precomputed sample k, latches the newest command (it should be the one for
   sample k-1; if not it is a *lost command* and the newest command received so far is
-  held), integrates over [t_k, t_{k+1}) and measures sample k+1.  A tick that comes late by whole periods
-  integrates through the missed samples without publishing them (``missed_samples``).
+  held), integrates over [t_k, t_{k+1}) and measures sample k+1.  A tick that comes late by
+  whole periods integrates through the missed samples without publishing them
+  (``missed_samples``).
 * lockstep (``use_sim_time: true``): the sim owns ``/clock`` (one tick per sample) and
   advances over [t_k, t_{k+1}) only once the command for sample k-1 has arrived, so a run is
   deterministic and goes as fast as the middleware allows.  Start-up handshake: sample 0
