@@ -5,7 +5,6 @@ go through the same check."""
 from __future__ import annotations
 
 import subprocess
-import sys
 import time
 
 import pytest
