@@ -455,6 +455,12 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                 status = 'timeout'
                 print(f'eha run: timed out after {timeout:g} s', file=err)
                 break
+            if not count and now - t_start > 45.0:
+                status = 'no start'
+                print('eha run: no sample within 45 s: the sim waits for the controller and for '
+                      'every ground-truth subscriber (monitor, recorder); see the node logs in '
+                      f'{log_dir}', file=err)
+                break
             if count and now - last_progress > 15.0:
                 status = 'stalled'
                 print('eha run: no samples for 15 s: the loop stalled', file=err)
@@ -499,7 +505,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
           f'{_us(result.get("rtt_p50_s"))}/{_us(result.get("rtt_p99_s"))} us', file=err)
     if status == 'complete' and not failed and not keep_logs:
         shutil.rmtree(log_dir, ignore_errors=True)
-    if failed or status in ('node failed', 'timeout', 'stalled', 'incomplete'):
+    if failed or status in ('node failed', 'timeout', 'stalled', 'incomplete', 'no start'):
         return 1
     if status == 'interrupted':
         return 130
