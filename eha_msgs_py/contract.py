@@ -23,6 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
+from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from eha_msgs_py.units import force_from_pressure, pressure_from_force
@@ -35,13 +36,17 @@ __all__ = [
     'ContractError',
     'DIAGNOSTICS',
     'ESTOP',
+    'ESTOP_RESET',
     'GROUND_TRUTH',
     'GROUND_TRUTH_SIGNALS',
     'JOINT_STATES',
     'REFERENCE',
+    'SERVICES',
+    'Service',
     'TOPICS',
     'Topic',
     'VALVE_COMMAND',
+    'check_stamp',
     'force_from_pressure',
     'make_command',
     'make_reference',
@@ -156,7 +161,8 @@ GROUND_TRUTH = Topic(
 )
 ESTOP = Topic(
     'estop', Bool, 'operator',
-    'data=true latches the valve current to 0 until reset', depth=1, transient_local=True,
+    'data=true latches the valve current to 0 (plant node, sim or driver); it stays 0 after '
+    'data=false until the `estop_reset` service is called', depth=1, transient_local=True,
 )
 DIAGNOSTICS = Topic(
     '/diagnostics', DiagnosticArray, 'every node',
@@ -166,6 +172,27 @@ CLOCK = Topic(
     '/clock', Clock, 'sim (lockstep mode only)', 'simulated time, one tick per sample',
     depth=1,
 )
+
+
+
+@dataclass(frozen=True)
+class Service:
+    name: str  #: relative service name
+    type: type
+    server: str
+    meaning: str
+
+    @property
+    def type_name(self) -> str:
+        mod = self.type.__module__.split('.')[0]
+        return f'{mod}/srv/{self.type.__name__}'
+
+
+ESTOP_RESET = Service(
+    'estop_reset', Trigger, 'plant (sim or driver)',
+    'clears a latched e-stop; refused (success=false) while `estop` is still true',
+)
+SERVICES: tuple[Service, ...] = (ESTOP_RESET,)
 
 TOPICS: tuple[Topic, ...] = (
     JOINT_STATES, VALVE_COMMAND, APPLIED_CURRENT, REFERENCE, CONTROLLER_STATE, GROUND_TRUTH,
@@ -194,6 +221,19 @@ def _index(names: Any, joint: str, what: str) -> int:
     except ValueError:
         msg = f'{what}: joint {joint!r} not in {list(names)!r}'
         raise ContractError(msg) from None
+
+
+def check_stamp(stamp_ns: int, now_ns: int, what: str, *, max_age_ns: int,
+                future_ns: int) -> int:
+    """``stamp_ns`` if it is neither more than ``future_ns`` ahead of ``now_ns`` nor more than
+    ``max_age_ns`` behind it, else ``ContractError`` (a stamp from the future or far past)."""
+    if stamp_ns > now_ns + future_ns:
+        msg = f'{what}: stamp {stamp_ns * 1e-9:.6f} s is {(stamp_ns - now_ns) * 1e-6:.3f} ms in the future'
+        raise ContractError(msg)
+    if stamp_ns < now_ns - max_age_ns:
+        msg = f'{what}: stamp {stamp_ns * 1e-9:.6f} s is {(now_ns - stamp_ns) * 1e-6:.3f} ms old'
+        raise ContractError(msg)
+    return stamp_ns
 
 
 def make_state(stamp_ns: int, joint: str, x1: float, x2: float, force: float,

@@ -1,6 +1,17 @@
 """``eha_sim`` node: the simulated EHA on the topic contract (``eha_msgs_py.contract``).
 
-A thin wrapper over ``eha_sim.plant.Plant``.  Sample k (state at t_k = epoch + k dt) is
+``PlantNode`` is the plant side shared by the sim and every hardware driver: it runs the
+sample clock, publishes ``joint_states`` and ``applied_current`` (the current actually written,
+after limits and watchdog), validates every ``valve_command`` (malformed, off-grid, future or
+stale stamps are rejected and counted, never applied), latches ``estop`` until the
+``estop_reset`` service, and passes every command through ``eha_sim.safety.SafetyLayer``
+(watchdog on the steady clock, current saturation, position soft limits, velocity limit)
+before the driver (``eha_sim.driver.Driver``) writes it.  A ``DriverError`` puts it in the safe
+state (0 A, an error log line, an ERROR on ``/diagnostics``) and it keeps trying; it never
+exits for a device fault.  ``SimNode`` is ``PlantNode`` over ``SimDriver`` (the model below);
+``eha_sim.driver_node.DriverNode`` is the same node over a UDP actuator.
+
+The sim is a thin wrapper over ``eha_sim.plant.Plant``.  Sample k (state at t_k = epoch + k dt) is
 published on ``joint_states`` (and the noise-free ``sim/ground_truth``) at t_k; the command the
 controller computes from it (``valve_command`` stamped t_k) is applied over [t_{k+1}, t_{k+2})
 (zero-order hold, one sample of delay) — exactly ``eha_control.offline.simulate(..., delay=1)``.
@@ -29,6 +40,7 @@ sample 0, e.g. a monitor or recorder).  Loop statistics also go to ``/diagnostic
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -40,12 +52,14 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from eha_control import params as P
-from eha_control.ros_params import (Extra, Throttle, declare_extras, declare_schema,
-                                    diagnostic_array, guard_live_changes, run_node)
+from eha_control.ros_params import (ConfigError, Extra, Throttle, declare_extras,
+                                    declare_schema, diagnostic_array, guard_live_changes,
+                                    run_node)
 from eha_msgs_py import contract as C
-from eha_sim.plant import Plant
+from eha_sim.driver import Driver, DriverError, Reading, SimDriver
+from eha_sim.safety import SAFETY_PARAMS, SafetyConfig, SafetyLayer
 
-__all__ = ['RttHistogram', 'SimNode', 'main']
+__all__ = ['EXTRAS', 'PlantNode', 'RttHistogram', 'SAFETY_EXTRAS', 'SimNode', 'main']
 
 SECTION = 'eha_sim'
 EXTRAS = (
@@ -56,6 +70,9 @@ EXTRAS = (
     Extra('wait_for_subscribers', 0, 'wait for this many sim/ground_truth subscriptions '
           '(monitor, recorder) before publishing sample 0', 0, 100),
 )
+#: the safety layer's parameters (every plant node: sim and drivers; eha_sim.safety)
+SAFETY_EXTRAS = tuple(Extra(n, d, desc, lo, hi) for n, d, desc, lo, hi in SAFETY_PARAMS)
+EXTRAS = EXTRAS + SAFETY_EXTRAS
 _HANDSHAKE_PERIOD_S = 0.1
 _SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
 
@@ -91,20 +108,49 @@ class RttHistogram:
         return min((i + 1) * self.BIN_NS, self.max_ns) * 1e-9
 
 
-class SimNode(Node):
-    def __init__(self, args: Sequence[str] | None = None, **kwargs: Any) -> None:
-        super().__init__('eha_sim', **kwargs)
-        self.values = declare_schema(self, SECTION, args, EXTRAS)
+class PlantNode(Node):
+    """The plant side on the contract around one ``Driver`` (see the module doc)."""
+
+    kind = 'plant'  #: for the start-up log line
+
+    def make_driver(self, values: dict[str, Any]) -> Driver:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __init__(self, args: Sequence[str] | None = None, node_name: str = 'eha_sim',
+                 extras: Sequence[Extra] = EXTRAS, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self.values = declare_schema(self, SECTION, args, extras)
         self.throttle = Throttle(1.0)
-        self.extra = declare_extras(self, EXTRAS, args)
+        self.extra = declare_extras(self, extras, args)
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
         self.finished = False
         self.exit_code = 0
         v = self.values
         self.joint = v['joint_name']
         self.cfg = P.plant_config(v)
-        self.plant = Plant(self.cfg)
+        self.area = self.cfg.params.A
+        self.driver = self.make_driver(v)
+        if self.lockstep and not getattr(self.driver, 'supports_lockstep', False):
+            msg = (f'use_sim_time: true (lockstep) needs a driver that waits for every '
+                   f'command; {type(self.driver).__name__} runs in real time only')
+            raise ConfigError(msg)
+        x = self.extra
+        if abs(x['safe_current']) > v['i_max']:
+            msg = (f'{node_name}.safe_current = {x["safe_current"]!r} is not allowed: '
+                   f'|safe_current| must not exceed i_max = {v["i_max"]!r}')
+            raise ConfigError(msg)
+        if x['position_min'] >= x['position_max']:
+            msg = (f'{node_name}.position_min = {x["position_min"]!r} must be below '
+                   f'position_max = {x["position_max"]!r}')
+            raise ConfigError(msg)
+        self.safety = SafetyLayer(SafetyConfig(
+            i_max=v['i_max'], command_timeout_s=x['command_timeout'],
+            safe_current=x['safe_current'], position_min=x['position_min'],
+            position_max=x['position_max'], velocity_limit=x['velocity_limit'],
+            fault_holdoff_s=x['fault_holdoff'], watchdog=not self.lockstep))
         self.dt_ns = round(1e9 / v['rate_hz'])
+        self.dt_s = 1.0 / v['rate_hz']
+        self.max_age_samples = max(1, round(x['max_command_age'] * 1e9 / self.dt_ns))
         duration = self.extra['duration']
         self.n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
         guard_live_changes(self, SECTION, self._apply)
@@ -117,20 +163,32 @@ class SimNode(Node):
                                               C.DIAGNOSTICS.qos())
         self.pub_clock = (self.create_publisher(C.CLOCK.type, C.CLOCK.name, C.CLOCK.qos())
                           if self.lockstep else None)
+        self.pub_applied = self.create_publisher(
+            C.APPLIED_CURRENT.type, C.APPLIED_CURRENT.name, C.APPLIED_CURRENT.qos())
         if self.lockstep:
             self._own_clock()
         self.sub_cmd = self.create_subscription(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
                                                 self._on_command, C.VALVE_COMMAND.qos())
+        self.sub_estop = self.create_subscription(C.ESTOP.type, C.ESTOP.name, self._on_estop,
+                                                  C.ESTOP.qos())
+        self.srv_reset = self.create_service(C.ESTOP_RESET.type, C.ESTOP_RESET.name,
+                                             self._on_estop_reset)
         self._state_msg = C.JointState()
         self._truth_msg = C.JointState()
+        self._applied_msg = C.JointState()
         self._clock_msg = C.Clock()
 
         # run state
         self.epoch_ns = 0
         self.k = -1  #: index of the last published sample
-        self._x = self.plant.x  #: true state of sample k + 1 (precomputed)
-        self._y = self.plant.measure()  #: its measurement
-        self._held = 0.0  #: current applied over the interval being integrated
+        self._r: Reading | None = None  #: reading of sample k (None: the driver failed)
+        self._r_pub: Reading | None = None
+        self._held = 0.0  #: commanded current latched for the interval being integrated
+        self.applied = 0.0  #: current last written to the driver (after the safety layer)
+        self.deadline_misses = 0  #: realtime ticks more than half a period late
+        self.max_lateness_ns = 0
+        self.fault_samples = 0  #: samples not published because the driver failed
+        self.driver_open = False
         self._cmds: dict[int, float] = {}  #: lockstep: received commands by sample index
         self._latest: tuple[int, float] | None = None  #: realtime: newest (index, current)
         self._pub_ns = array('q', bytes(8 * 1024))  #: monotonic publish time by k % 1024
@@ -154,10 +212,15 @@ class SimNode(Node):
         self._ready_since: float | None = None
         mode = 'lockstep' if self.lockstep else 'realtime'
         self.get_logger().info(
-            f'{mode} at {v["rate_hz"]:g} Hz, load case {v["load_case"]}, noise '
-            f'{"on" if v["noise"] else "off"} (seed {v["seed"]}), '
-            f'{self.plant.substeps} substeps/sample, '
-            f'{"until shut down" if not self.n_samples else f"{self.n_samples} samples"}')
+            f'{mode} at {v["rate_hz"]:g} Hz, {self.describe()}, '
+            f'{"until shut down" if not self.n_samples else f"{self.n_samples} samples"}; '
+            f'safety: |u| <= {v["i_max"]:g} A, position [{x["position_min"]:g}, '
+            f'{x["position_max"]:g}] m, |velocity| <= {x["velocity_limit"]:g} m/s, '
+            + ('watchdog off (lockstep)' if self.lockstep else
+               f'watchdog {x["command_timeout"] * 1e3:g} ms -> {x["safe_current"]:g} A'))
+
+    def describe(self) -> str:
+        return type(self.driver).__name__
 
     def _own_clock(self) -> None:
         """Lockstep: this node *is* the clock.  Its time source would subscribe to the /clock
@@ -175,12 +238,58 @@ class SimNode(Node):
         """Live change: rebuild the plant config, keep the state (and the noise stream)."""
         self.values.update(changed)
         cfg = P.plant_config(self.values)
-        plant = Plant(cfg)
-        plant.x, plant.k = self.plant.x, self.plant.k
-        if cfg.noise == self.cfg.noise:
-            plant.noise = self.plant.noise
-        self.cfg, self.plant = cfg, plant
+        reconfigure = getattr(self.driver, 'reconfigure', None)
+        if reconfigure is not None:
+            reconfigure(cfg)
+        self.cfg = cfg
+        self.area = cfg.params.A
+        self.safety.cfg = SafetyConfig(**{**self.safety.cfg.__dict__, 'i_max': cfg.i_max})
         self.get_logger().info(f'parameters changed: {changed}')
+
+    # -- the driver, safely --------------------------------------------------------------
+    def _fault(self, where: str, exc: Exception) -> None:
+        now = time.monotonic_ns()
+        new = self.safety.fault(f'{where}: {exc}', now)
+        try:
+            self.driver.safe()
+        except Exception:  # noqa: BLE001 - safe() must not raise; if it does, carry on
+            pass
+        if new or self.throttle('fault'):
+            self.get_logger().error(
+                f'driver fault ({where}): {exc} -> safe state (0 A); retrying')
+        if new:
+            self._publish_diagnostics()
+
+    def _read(self) -> Reading | None:
+        """The driver's reading of this sample, or None (fault: safe state, counted)."""
+        try:
+            r = self.driver.read()
+            if r.faults:
+                raise DriverError('device reports ' + ', '.join(r.faults))
+            if not (math.isfinite(r.x1) and math.isfinite(r.x2) and math.isfinite(r.x3)):
+                raise DriverError(f'non-finite reading {(r.x1, r.x2, r.x3)}')
+        except DriverError as exc:
+            self._fault('read', exc)
+            return None
+        if self.safety.fault_text is not None and self.safety.clear_fault(time.monotonic_ns()):
+            self.get_logger().info('driver healthy again: commands are applied again')
+        return r
+
+    def _on_estop(self, msg: Any) -> None:
+        asserted = bool(getattr(msg, 'data', False))
+        if self.safety.estop(asserted):
+            self.get_logger().error('E-STOP: valve current 0 A (latched until the '
+                                    f'{C.ESTOP_RESET.name} service is called)')
+            self._publish_diagnostics()
+        elif not asserted and self.safety.estopped:
+            self.get_logger().warning(f'estop released; still latched until '
+                                      f'{C.ESTOP_RESET.name} is called')
+
+    def _on_estop_reset(self, _request: Any, response: Any) -> Any:
+        ok, text = self.safety.reset_estop()
+        response.success, response.message = ok, text
+        (self.get_logger().info if ok else self.get_logger().warning)(f'estop_reset: {text}')
+        return response
 
     # -- start-up -----------------------------------------------------------------------
     def _check_start(self) -> None:
@@ -219,16 +328,15 @@ class SimNode(Node):
             return
         if self.throttle('t1'):
             self.get_logger().info('waiting for the command for sample 0 (handshake)')
-        self._publish(0, self._x_pub, self._y_pub)
+        if self._r_pub is not None:
+            self._publish(0, self._r_pub)
 
     # -- the loop -----------------------------------------------------------------------
-    def _publish(self, k: int, x: tuple[float, float, float], y: tuple[float, float, float]
-                 ) -> None:
+    def _publish(self, k: int, r: Reading) -> None:
         """Sample k: ``joint_states`` first (the loop's critical path), then ``/clock``
-        (lockstep) and ``sim/ground_truth``."""
+        (lockstep) and ``sim/ground_truth`` (when the driver knows the truth)."""
         stamp = self.epoch_ns + k * self.dt_ns
-        a = self.cfg.params.A
-        C.make_state(stamp, self.joint, y[0], y[1], C.force_from_pressure(a, y[2]),
+        C.make_state(stamp, self.joint, r.x1, r.x2, C.force_from_pressure(self.area, r.x3),
                      self._state_msg)
         self._pub_ns[k & 1023] = time.monotonic_ns()
         self.pub_state.publish(self._state_msg)
@@ -237,17 +345,20 @@ class SimNode(Node):
             self._clock_msg.clock = self._state_msg.header.stamp
             self.pub_clock.publish(self._clock_msg)
             self._set_clock(self._clock_msg)
-        t = k * self.plant.dt
-        mL = self.cfg.load.amplitude(t)
-        C.make_signals(stamp, C.GROUND_TRUTH_SIGNALS,
-                       [x[0], x[1], x[2], mL, self.plant.tau_l(t, x[0])], self._truth_msg)
-        self.pub_truth.publish(self._truth_msg)
+        if r.truth is not None:
+            C.make_signals(stamp, C.GROUND_TRUTH_SIGNALS, list(r.truth), self._truth_msg)
+            self.pub_truth.publish(self._truth_msg)
 
     def _publish_next(self) -> None:
-        """Publish the precomputed sample ``k + 1`` and make it the current one."""
+        """Read sample ``k + 1`` from the driver, publish it and make it the current one (a
+        failed read publishes nothing: the sample is counted in ``fault_samples``)."""
         k = self.k + 1
-        self._x_pub, self._y_pub = self._x, self._y
-        self._publish(k, self._x, self._y)
+        r = self._r = self._read()
+        if r is not None:
+            self._r_pub = r
+            self._publish(k, r)
+        else:
+            self.fault_samples += 1
         self.k = k
         now = time.monotonic_ns()
         if k == 0:
@@ -257,15 +368,41 @@ class SimNode(Node):
             self._finish()
 
     def _integrate(self, u: float) -> None:
-        """Integrate over [t_k, t_{k+1}) with ``u`` held and measure sample k + 1."""
+        """Hold ``u`` over [t_k, t_{k+1}): through the safety layer to the driver (the sim
+        integrates and measures sample k + 1), then ``applied_current`` stamped t_k."""
         self._held = u
-        self._x = self.plant.advance(u)
-        self._y = self.plant.measure()
-        x = self._x
-        if not (abs(x[0]) < 1.0 and abs(x[2]) < 10.0 * self.cfg.params.Ps):
-            if self.throttle('t2'):
-                self.get_logger().warning(f'plant state out of range at t = {self.plant.t:.4f} s: '
-                                          f'x = {x}')
+        sl = self.safety
+        r = self._r
+        trips = sl.counters.watchdog_trips
+        if r is None:  # no valid reading for this sample: nothing to judge the limits by
+            sl.counters.written += 1
+            sl.counters.fault_samples += 1
+            a = 0.0
+        else:
+            a = sl.apply(u, r.x1, r.x2, time.monotonic_ns())
+        if sl.counters.watchdog_trips != trips:
+            self.get_logger().warning(
+                f'watchdog: no valid valve_command for {sl.last_trip_latency_s * 1e3:.2f} ms '
+                f'(> {sl.cfg.command_timeout_s * 1e3:g} ms) at sample {self.k}: '
+                f'{sl.cfg.safe_current:g} A until commands resume')
+        self.applied = a
+        try:
+            self.driver.write(a)
+        except DriverError as exc:
+            self._fault('write', exc)
+            self.applied = 0.0
+        C.make_command(self.epoch_ns + self.k * self.dt_ns, self.joint, self.applied,
+                       self._applied_msg, C.APPLIED_CURRENT)
+        self.pub_applied.publish(self._applied_msg)
+        if sl.flags in ('position_limit', 'velocity_limit') and self.throttle('t7'):
+            self.get_logger().warning(f'{sl.flags.replace("_", " ")}: refused {u:.6g} A at '
+                                      f'x1 = {r.x1:.6g} m, x2 = {r.x2:.6g} m/s')
+        if r is not None and r.truth is not None:
+            x = r.truth
+            if not (abs(x[0]) < 1.0 and abs(x[2]) < 10.0 * self.cfg.params.Ps):
+                if self.throttle('t2'):
+                    self.get_logger().warning(f'plant state out of range at sample {self.k}: '
+                                              f'x = {x[:3]}')
 
     def _on_tick(self) -> None:
         if self.finished or self.done:
@@ -274,6 +411,11 @@ class SimNode(Node):
         due = (now - self.epoch_ns) // self.dt_ns
         if due <= self.k:
             return
+        late = now - self.epoch_ns - due * self.dt_ns
+        if late > self.max_lateness_ns:
+            self.max_lateness_ns = late
+        if late > self.dt_ns // 2 or due > self.k + 1:
+            self.deadline_misses += 1
         while due > self.k + 1:  # late by whole periods: sample k + 1 is never published
             self.k += 1
             self.missed_samples += 1
@@ -316,20 +458,39 @@ class SimNode(Node):
     def done(self) -> bool:
         return bool(self.n_samples) and self.k >= self.n_samples - 1
 
+    def _reject(self, reason: str, text: str) -> None:
+        n = self.safety.reject(reason)
+        if self.throttle('t5'):
+            self.get_logger().warning(f'rejected valve_command ({reason}, '
+                                      f'{self.safety.counters.as_dict()["rejected_total"]} '
+                                      f'rejected so far, {n} of this kind): {text}')
+
     def _on_command(self, msg: Any) -> None:
         now = time.monotonic_ns()
         try:
             stamp, u = C.read_command(msg, self.joint)
         except C.ContractError as exc:
-            if self.throttle('t5'):
-                self.get_logger().warning(f'bad valve_command: {exc}')
+            self._reject('malformed', str(exc))
+            return
+        except Exception as exc:  # noqa: BLE001 - e.g. a stamp field out of range
+            self._reject('malformed', repr(exc))
+            return
+        if not self.started:
+            self._reject('before_start', f'stamp {stamp} ns before sample 0')
             return
         j, rem = divmod(stamp - self.epoch_ns, self.dt_ns)
-        if rem or j < 0 or j > self.k:
-            if self.throttle('t6'):
-                self.get_logger().warning(f'valve_command stamp {stamp} ns is not a published '
-                                          'sample')
+        if rem or j < 0:
+            self._reject('off_grid', f'stamp {stamp} ns is not a sample time')
             return
+        if j > self.k:
+            self._reject('future', f'stamp of sample {j}, newest published is {self.k}')
+            return
+        if j < self.k - self.max_age_samples:
+            self._reject('stale', f'stamp of sample {j}, {self.k - j} samples old '
+                         f'(> max_command_age)')
+            return
+        if not self.lockstep and self.safety.command_received(now):
+            self.get_logger().info(f'valve_command resumed (sample {j}): watchdog cleared')
         if self.lockstep and (j in self._cmds or j < self.k - 1):
             return  # a reply to a re-published (handshake) sample
         if self.k - j < 1024:
@@ -383,6 +544,11 @@ class SimNode(Node):
             'rtt_max_s': self.rtt.max_ns * 1e-9 if self.rtt.n else None,
             'loop_closed_at_sample': self.closed_at,
             'done': self.done,
+            'deadline_misses': self.deadline_misses,
+            'max_tick_lateness_s': self.max_lateness_ns * 1e-9,
+            'fault_samples': self.fault_samples,
+            'applied_current': self.applied,
+            **self.safety.status(),
         }
 
     def _write_summary(self) -> None:
@@ -408,13 +574,45 @@ class SimNode(Node):
         self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus
+
         s = self.summary()
         message = 'done' if s['done'] else ('running' if self.started else 'waiting')
-        self.pub_diag.publish(diagnostic_array(self, message, s, ok=not self.lost_commands))
+        arr = diagnostic_array(self, message, s, ok=not self.lost_commands)
+        st = arr.status[0]
+        state = self.safety.state()
+        if state == 'fault':
+            st.level = DiagnosticStatus.ERROR
+            st.message = f'driver fault: {self.safety.fault_text}'
+        elif state in ('estop', 'watchdog'):
+            st.level = max(st.level, DiagnosticStatus.WARN)
+            st.message = f'{message}; {state}'
+        self.pub_diag.publish(arr)
 
     def close(self) -> None:
         if self.started and not self._summary_written:
             self._write_summary()
+        try:
+            self.driver.safe()
+            self.driver.close()
+        except Exception as exc:  # noqa: BLE001 - at exit: report, do not mask the exit
+            self.get_logger().warning(f'driver close: {exc}')
+
+
+class SimNode(PlantNode):
+    """The simulated EHA: ``PlantNode`` over ``SimDriver`` (``eha_sim.plant.Plant``)."""
+
+    def make_driver(self, values: dict[str, Any]) -> Driver:
+        return SimDriver(P.plant_config(values))
+
+    @property
+    def plant(self) -> Any:
+        return self.driver.plant
+
+    def describe(self) -> str:
+        v = self.values
+        return (f'load case {v["load_case"]}, noise {"on" if v["noise"] else "off"} '
+                f'(seed {v["seed"]}), {self.plant.substeps} substeps/sample')
 
 
 def main(args: list[str] | None = None) -> int:
