@@ -7,14 +7,12 @@ import time
 
 import pytest
 
-from ros_util import MODULES, PAPER, Listener, start_nodes, stop_all
+from ros_util import MODULES, PAPER, Listener, domain, start_nodes, stop_all  # noqa: F401
 
 pytest.importorskip('rclpy')
 
 from eha_control import params as P  # noqa: E402
 from eha_msgs_py import contract as C  # noqa: E402
-
-DOMAIN = 20
 
 #: node -> (published topics, subscribed topics), in lockstep mode
 EXPECTED = {
@@ -39,10 +37,10 @@ def _wait_graph(node, names, timeout=30.0):
     return {n for n, _ in node.get_node_names_and_namespaces()}
 
 
-def test_nodes_topics_types_and_descriptors(tmp_path):
-    procs = start_nodes(MODULES, DOMAIN, PAPER, tmp_path, lockstep=True)
+def test_nodes_topics_types_and_descriptors(tmp_path, domain):
+    procs = start_nodes(MODULES, domain, PAPER, tmp_path, lockstep=True)
     try:
-        with Listener(DOMAIN, []) as lis:
+        with Listener(domain, []) as lis:
             node = lis.node
             have = _wait_graph(node, set(EXPECTED))
             assert set(EXPECTED) <= have, f'nodes seen: {have}'

@@ -9,8 +9,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd, params_with, ros_env,
-                      start_nodes, stop_all, write_params)
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, domain, eha_run_cmd,  # noqa: F401
+                      params_with, ros_env, start_nodes, stop_all, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -29,7 +29,7 @@ def test_the_test_configuration_is_stable_offline():
 
 @pytest.mark.parametrize('extra,atol', [((), 1e-9), (('eha_controller.lead_s=0.0005',), 1e-7)],
                          ids=['on-grid', 'off-grid-lead'])
-def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol):
+def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol, domain):
     # on the grid the wire carries the offline reference values: equal to 1e-9 m (in fact to
     # rounding).  An off-grid lead makes the controller extrapolate the grid point before the
     # needed time (Taylor, 3rd order, ~1e-12 m of reference error) where offline evaluates
@@ -40,8 +40,8 @@ def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol):
     pf = write_params(tmp_path / 'p.yaml', values)
     sim_args = ['-p', f'duration:={DURATION}', '-p', 'wait_for_subscribers:=1',
                 '-p', f'summary_file:={tmp_path / "summary.json"}']
-    with Listener(22, [C.GROUND_TRUTH, C.CONTROLLER_STATE]) as lis:
-        procs = start_nodes(MODULES, 22, pf, tmp_path, lockstep=True,
+    with Listener(domain, [C.GROUND_TRUTH, C.CONTROLLER_STATE]) as lis:
+        procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=True,
                             extra={'eha_sim': sim_args})
         try:
             last_ns = (n - 1) * round(1e9 / values['eha_sim']['rate_hz'])
@@ -72,13 +72,13 @@ def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol):
     assert summary['samples'] == n and summary['lost_commands'] == 0
 
 
-def test_eha_run_lockstep_json_matches_offline_metrics(tmp_path):
+def test_eha_run_lockstep_json_matches_offline_metrics(tmp_path, domain):
     values = params_with(SETS)
     ref = offline.simulate(values, DURATION, delay=1).metrics
     pf = write_params(tmp_path / 'p.yaml', values)
     r = subprocess.run(eha_run_cmd('--params', str(pf), '--mode', 'lockstep',
                                    '--duration', str(DURATION), '--json'),
-                       env=ros_env(23), cwd=REPO, capture_output=True, text=True, timeout=150)
+                       env=ros_env(domain), cwd=REPO, capture_output=True, text=True, timeout=150)
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads(r.stdout)
     assert m['status'] == 'complete' and m['samples'] == ref['samples'], m

@@ -9,16 +9,15 @@ import time
 
 import pytest
 
-from ros_util import (PAPER, REPO, Listener, NodeProcess, eha_run_cmd, params_with, ros_env,
-                      write_params)
+from ros_util import (PAPER, REPO, Listener, NodeProcess, domain, eha_run_cmd,  # noqa: F401
+                      params_with, ros_env, write_params)
 
 pytest.importorskip('rclpy')
 
-DOMAIN = 21
 
 
-def _run_until_exit(name, args, tmp_path, timeout=30.0):
-    p = NodeProcess(name, args, DOMAIN, tmp_path)
+def _run_until_exit(name, args, tmp_path, domain, timeout=30.0):
+    p = NodeProcess(name, args, domain, tmp_path)
     code = p.wait(timeout)
     out = p.output()
     if code is None:
@@ -31,40 +30,41 @@ def _run_until_exit(name, args, tmp_path, timeout=30.0):
     ('eha_sim', 'load_case', 3, '[1, 2]'),
     ('eha_reference', 'profile', 'ramp', "'sine'"),
 ])
-def test_bad_value_in_file_stops_the_node(tmp_path, node, param, bad, expect):
+def test_bad_value_in_file_stops_the_node(tmp_path, node, param, bad, expect, domain):
     values = params_with(())
     values[node][param] = bad
     pf = write_params(tmp_path / 'bad.yaml', values)
-    code, out = _run_until_exit(node, ['--ros-args', '--params-file', str(pf)], tmp_path)
+    code, out = _run_until_exit(node, ['--ros-args', '--params-file', str(pf)], tmp_path,
+                                domain)
     assert code not in (None, 0), out
     assert f'{node}.{param}' in out and str(pf) in out and expect in out, out
 
 
-def test_wrong_type_in_file_says_how_to_fix_it(tmp_path):
+def test_wrong_type_in_file_says_how_to_fix_it(tmp_path, domain):
     text = PAPER.read_text().replace('K1: 200.0', 'K1: 200')
     pf = tmp_path / 'int.yaml'
     pf.write_text(text)
     code, out = _run_until_exit('eha_controller', ['--ros-args', '--params-file', str(pf)],
-                                tmp_path)
+                                tmp_path, domain)
     assert code not in (None, 0)
     assert 'eha_controller.K1' in out and 'write 200.0' in out, out
 
 
-def test_bad_command_line_value_names_it(tmp_path):
+def test_bad_command_line_value_names_it(tmp_path, domain):
     code, out = _run_until_exit('eha_sim', ['--ros-args', '--params-file', str(PAPER), '-p',
-                                            'eha_sim:max_step:=0.5'], tmp_path)
+                                            'eha_sim:max_step:=0.5'], tmp_path, domain)
     assert code not in (None, 0)
     assert 'eha_sim.max_step' in out and '-p eha_sim:max_step:=0.5' in out, out
 
 
-def test_live_changes_are_checked(tmp_path):
+def test_live_changes_are_checked(tmp_path, domain):
     from rcl_interfaces.srv import SetParameters
     from rclpy.parameter import Parameter
 
-    p = NodeProcess('eha_controller', ['--ros-args', '--params-file', str(PAPER)], DOMAIN,
+    p = NodeProcess('eha_controller', ['--ros-args', '--params-file', str(PAPER)], domain,
                     tmp_path)
     try:
-        with Listener(DOMAIN, []) as lis:
+        with Listener(domain, []) as lis:
             cli = lis.node.create_client(SetParameters, '/eha_controller/set_parameters')
             assert cli.wait_for_service(timeout_sec=30.0), p.output()
 
@@ -89,10 +89,10 @@ def test_live_changes_are_checked(tmp_path):
         assert p.stop() == 0, p.output()
 
 
-def test_bringup_rejects_a_bad_set_before_starting_anything():
+def test_bringup_rejects_a_bad_set_before_starting_anything(domain):
     t0 = time.monotonic()
     r = subprocess.run(eha_run_cmd('--params', str(PAPER), '--set', 'eha_controller.K1=-3.0'),
-                       env=ros_env(DOMAIN), cwd=REPO,
+                       env=ros_env(domain), cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stderr
     assert 'eha_controller.K1' in r.stderr and '(0, inf]' in r.stderr

@@ -11,21 +11,22 @@ import subprocess
 
 import pytest
 
-from ros_util import REPO, STABLE_SETS, eha_run_cmd, params_with, ros_env, write_params
+from ros_util import (REPO, STABLE_SETS, domain, eha_run_cmd, params_with,  # noqa: F401
+                      ros_env, write_params)
 
 pytest.importorskip('rclpy')
 
 DURATION = 3.0
 
 
-def test_realtime_run_tracks(tmp_path):
+def test_realtime_run_tracks(tmp_path, domain):
     # a 10 mm smooth step: not moving would give an RMS error of 9.5 mm, offline with 1-3
     # samples of delay this configuration gives 0.5-1.5 mm
     values = params_with(STABLE_SETS + ('eha_sim.seed=3', 'eha_reference.profile=step'))
     pf = write_params(tmp_path / 'p.yaml', values)
     r = subprocess.run(eha_run_cmd('--params', str(pf), '--mode', 'realtime',
                                    '--duration', str(DURATION), '--json'),
-                       env=ros_env(24), cwd=REPO, capture_output=True, text=True, timeout=120)
+                       env=ros_env(domain), cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads(r.stdout)
     print(json.dumps({k: m[k] for k in ('rate_hz', 'lost_commands', 'missed_samples',

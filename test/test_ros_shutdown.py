@@ -9,18 +9,16 @@ import time
 
 import pytest
 
-from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd, params_with, ros_env,
-                      start_nodes, write_params)
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, domain, eha_run_cmd,  # noqa: F401
+                      params_with, ros_env, start_nodes, write_params)
 
 pytest.importorskip('rclpy')
 
-DOMAIN = 25
 
-
-def test_sigint_while_running_exits_zero_quickly(tmp_path):
+def test_sigint_while_running_exits_zero_quickly(tmp_path, domain):
     pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
-    with Listener(DOMAIN, []):  # a ground-truth-free listener: the sim starts on its own
-        procs = start_nodes(MODULES, DOMAIN, pf, tmp_path, lockstep=False)
+    with Listener(domain, []):  # a ground-truth-free listener: the sim starts on its own
+        procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=False)
         try:
             time.sleep(4.0)
             alive = {n: p.proc.poll() is None for n, p in procs.items()}
@@ -39,11 +37,11 @@ def test_sigint_while_running_exits_zero_quickly(tmp_path):
         assert 'FATAL' not in p.output() and 'Traceback' not in p.output(), p.output()
 
 
-def test_interrupted_bringup_stops_its_nodes(tmp_path):
+def test_interrupted_bringup_stops_its_nodes(tmp_path, domain):
     pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
     proc = subprocess.Popen(eha_run_cmd('--params', str(pf), '--duration', '60',
                                         '--log-dir', str(tmp_path / 'logs')),
-                            env=ros_env(26), cwd=REPO, stderr=subprocess.PIPE, text=True)
+                            env=ros_env(domain), cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
         seen = ''
         t0 = time.monotonic()
@@ -57,7 +55,7 @@ def test_interrupted_bringup_stops_its_nodes(tmp_path):
             proc.kill()
     assert proc.returncode == 130, seen + err
     assert 'exited with code' not in err, err  # every node exited 0
-    with Listener(26, []) as lis:
+    with Listener(domain, []) as lis:
         time.sleep(2.0)
         names = {n for n, _ in lis.node.get_node_names_and_namespaces()}
     assert not names & set(MODULES), names
