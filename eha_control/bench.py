@@ -1,0 +1,636 @@
+"""``eha bench`` — measure the loop against its limits; prints one JSON object.
+
+Phases (one invocation, every child process ended before it returns):
+
+* ``pure``: ``controller_step_us`` (median per-call time of ``Controller.step`` with the
+  packaged ``config/eha.yaml``, fed the states, references of a recorded offline run),
+  ``sim_step_us`` (one 1 ms ``Plant.advance``), ``offline_realtime_factor`` (``eha sim``'s
+  ``offline.simulate``: 2 s at 1 kHz, delay 1, simulated seconds per wall second) — all
+  in-process with ``time.perf_counter``, medians over many blocks;
+* ``executors``: a minimal 1 kHz ping/pong pair (two processes, ``sensor_msgs/JointState``,
+  reliable depth 10) spun by the default ``SingleThreadedExecutor`` and by the
+  ``EventsExecutor`` the nodes use, back to back in the same run: achieved rate, RTT and CPU
+  per process, and the CPU ratio (the nodes have no executor switch, so this is standalone);
+* ``realtime`` and ``realtime_recorder``: ``eha run --mode realtime`` (``bringup.main``
+  in-process) without and with the recorder: ``loop_rate_hz`` (sim summary), the sim's
+  publish periods (``period_*_us``, from the receive times of ``sim/ground_truth`` in the
+  monitor, which the sim publishes right after ``joint_states`` in the same tick), RTT
+  percentiles and lost commands (sim summary), CPU per node (``/proc``, % of one core);
+* ``lockstep``: ``eha run --mode lockstep`` samples per second (three processes).  The
+  package cannot compose the nodes in one process, so the one-process figure is null.
+
+``--runs N`` repeats every phase N times and reports the median of every number (the
+per-run values under ``runs``).  ``--duration`` bounds each realtime phase (default 5 s);
+the whole default bench takes about a minute.  Progress goes to stderr.
+
+ROS_DOMAIN_ID: a free one of 70-89 per phase (``EHA_BENCH_DOMAINS=lo-hi`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ['main', 'measure_pure', 'merge_runs']
+
+_PROBE_MODULE = 'eha_control.bench'
+_EXECUTORS = ('single', 'events')
+
+
+# ---------------------------------------------------------------------------------------
+# helpers
+def _err(text: str) -> None:
+    print(f'eha bench: {text}', file=sys.stderr, flush=True)
+
+
+def _domains() -> range:
+    spec = os.environ.get('EHA_BENCH_DOMAINS', '70-89')
+    lo, hi = (int(v) for v in spec.split('-', 1))
+    return range(lo, hi + 1)
+
+
+_used_domains: set[int] = set()
+
+
+def _free_domain() -> int:
+    """A domain of 70-89 whose DDS ports nobody has bound, not used by this bench yet."""
+    from eha_control.bringup import _bound_udp_ports
+
+    bound = _bound_udp_ports()
+    doms = list(_domains())
+    start = os.getpid() % len(doms)
+    order = doms[start:] + doms[:start]
+    for d in order:
+        base = 7400 + 250 * d
+        if d not in _used_domains and not any(p in bound for p in range(base, base + 250)):
+            _used_domains.add(d)
+            return d
+    _used_domains.clear()
+    return order[0]
+
+
+def _cpu_s(pid: int | str = 'self') -> float:
+    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def _percentiles_us(values_ns: list[int]) -> dict[str, float | None]:
+    if not values_ns:
+        return {'p50': None, 'p99': None, 'max': None}
+    import numpy as np
+
+    a = np.asarray(values_ns, dtype=float) * 1e-3
+    return {'p50': float(np.percentile(a, 50)), 'p99': float(np.percentile(a, 99)),
+            'max': float(a.max())}
+
+
+def _r(v: Any, nd: int = 3) -> Any:
+    return None if v is None else round(float(v), nd)
+
+
+def machine() -> dict[str, Any]:
+    import importlib.metadata as md
+
+    try:
+        rclpy_version = md.version('ros-jazzy-rclpy')
+    except md.PackageNotFoundError:
+        rclpy_version = None
+    return {
+        'cores': os.cpu_count(),
+        'python': platform.python_version(),
+        'rclpy': rclpy_version,
+        'rmw': os.environ.get('RMW_IMPLEMENTATION') or 'rmw_fastrtps_cpp (default)',
+        'load_average_at_start': [round(v, 2) for v in os.getloadavg()],
+        'platform': platform.platform(),
+        'other_eha_processes_at_start': _other_eha_processes(),
+    }
+
+
+def _other_eha_processes() -> int:
+    """Processes of this package (nodes, eha commands, tests) already running: context for
+    the figures on a machine shared with other runs."""
+    n = 0
+    me = os.getpid()
+    for d in Path('/proc').iterdir():
+        if not d.name.isdigit() or int(d.name) == me:
+            continue
+        try:
+            cmd = (d / 'cmdline').read_bytes().replace(b'\0', b' ')
+        except OSError:
+            continue
+        if b'eha_' in cmd or b'bin/eha ' in cmd or b'pytest' in cmd:
+            n += 1
+    return n
+
+
+# ---------------------------------------------------------------------------------------
+# pure parts
+def _blocks(fn: Any, n_items: int, block: int, repeats: int) -> float:
+    """Median over blocks of the time per item [us]; ``fn(i0, i1)`` runs items i0..i1-1."""
+    per: list[float] = []
+    clock = time.perf_counter
+    for _ in range(repeats):
+        for i0 in range(0, n_items - block + 1, block):
+            t0 = clock()
+            fn(i0, i0 + block)
+            per.append((clock() - t0) / block * 1e6)
+    return statistics.median(per)
+
+
+def measure_pure(repeats: int = 5) -> dict[str, Any]:
+    """controller_step_us, sim_step_us, offline_realtime_factor (medians)."""
+    from eha_control import params as P
+    from eha_control.baselines import make_controller
+    from eha_control.offline import simulate
+    from eha_control.params import plant_config, reference_from
+    from eha_sim.plant import Plant
+
+    values = P.load_params(P.config_path('eha.yaml'))
+    duration = 2.0
+    # offline closed loop, as `eha sim` runs it (2 s at 1 kHz, one sample of delay)
+    walls = []
+    res = None
+    for _ in range(max(3, repeats)):
+        t0 = time.perf_counter()
+        res = simulate(values, duration, delay=1)
+        walls.append(time.perf_counter() - t0)
+    assert res is not None
+    wall = statistics.median(walls)
+    n = len(res.t)
+
+    # controller: the states and references the offline run fed it, a fresh controller per
+    # pass (the same branch mix as in the loop)
+    ys = [tuple(map(float, row)) for row in res.y]
+    ts = [float(v) for v in res.t]
+    ctrl0 = make_controller(values['eha_controller'])
+    reference = reference_from(values['eha_reference'])
+    refs = [reference.sample(ctrl0.ref_time(t)) for t in ts]
+    state = {'c': ctrl0}
+
+    def run_ctrl(i0: int, i1: int) -> None:
+        step = state['c'].step
+        for i in range(i0, i1):
+            y = ys[i]
+            step(ts[i], y[0], y[1], y[2], refs[i])
+
+    ctrl_us: list[float] = []
+    for _ in range(repeats):
+        state['c'] = make_controller(values['eha_controller'])
+        ctrl_us.append(_blocks(run_ctrl, n, 100, 1))
+    # plant: one 1 ms advance with the currents the run applied
+    ua = [float(v) for v in res.u_applied]
+    pstate = {'p': Plant(plant_config(values['eha_sim']))}
+
+    def run_plant(i0: int, i1: int) -> None:
+        adv = pstate['p'].advance
+        for i in range(i0, i1):
+            adv(ua[i])
+
+    sim_us: list[float] = []
+    for _ in range(repeats):
+        pstate['p'] = Plant(plant_config(values['eha_sim']))
+        sim_us.append(_blocks(run_plant, n - 1, 100, 1))
+    return {
+        'controller_step_us': _r(statistics.median(ctrl_us)),
+        'sim_step_us': _r(statistics.median(sim_us)),
+        'offline_realtime_factor': _r(duration / wall, 2),
+        'offline_wall_s': _r(wall, 4),
+        'offline_samples': n,
+    }
+
+
+# ---------------------------------------------------------------------------------------
+# executor probe: ping (1 kHz timer -> 'bench_ping', RTT from 'bench_pong') and pong (echo)
+def _probe_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog='eha bench --probe')
+    ap.add_argument('role', choices=('ping', 'pong'))
+    ap.add_argument('--executor', choices=_EXECUTORS, required=True)
+    ap.add_argument('--duration', type=float, default=2.0)
+    ap.add_argument('--rate', type=float, default=1000.0)
+    opts = ap.parse_args(argv)
+
+    import gc
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.experimental import EventsExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
+    from rclpy.task import Future
+    from sensor_msgs.msg import JointState
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node(f'eha_bench_{opts.role}')
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    done = Future()
+    out: dict[str, Any] = {'role': opts.role, 'executor': opts.executor}
+    mono = time.monotonic_ns
+    if opts.role == 'pong':
+        pub = node.create_publisher(JointState, 'bench_pong', qos)
+        st = {'n': 0, 'c0': 0.0, 'w0': 0, 'last': 0}
+
+        def on_ping(msg: Any) -> None:
+            pub.publish(msg)
+            st['n'] += 1
+            if st['n'] == 1:
+                st['c0'], st['w0'] = time.process_time(), mono()
+            st['last'] = mono()
+            if msg.name and msg.name[0] == 'stop':
+                out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
+                                      / max(1e-9, (mono() - st['w0']) * 1e-9))
+                out['received'] = st['n']
+                done.set_result(True)
+
+        node.create_subscription(JointState, 'bench_ping', on_ping, qos)
+    else:
+        pub = node.create_publisher(JointState, 'bench_ping', qos)
+        msg = JointState()
+        msg.name = ['eha_joint']
+        msg.position, msg.velocity, msg.effort = [0.0], [0.0], [0.0]
+        n_target = int(round(opts.duration * opts.rate))
+        sent: dict[int, int] = {}
+        rtts: list[int] = []
+        st = {'k': 0, 'started': False, 'c0': 0.0, 'w0': 0, 'w1': 0, 'since': None}
+
+        def on_pong(m: Any) -> None:
+            k = int(m.position[0])
+            t = sent.pop(k, None)
+            if t is not None:
+                rtts.append(mono() - t)
+
+        def tick() -> None:
+            if not st['started']:
+                if pub.get_subscription_count() < 1 or sub.get_publisher_count() < 1:
+                    st['since'] = None
+                    return
+                now = time.monotonic()
+                if st['since'] is None:
+                    st['since'] = now
+                if now - st['since'] < 0.3:  # let the other side's matching settle
+                    return
+                st['started'] = True
+                st['c0'], st['w0'] = time.process_time(), mono()
+            k = st['k']
+            if k >= n_target:
+                if not st['w1']:
+                    st['w1'] = mono()
+                    st['c1'] = time.process_time()
+                    msg.name = ['stop']
+                    msg.position = [-1.0]
+                    pub.publish(msg)
+                    st['stop_at'] = time.monotonic()
+                elif time.monotonic() - st['stop_at'] > 0.2 and not done.done():
+                    done.set_result(True)
+                return
+            msg.position = [float(k)]
+            sent[k] = mono()
+            pub.publish(msg)
+            st['k'] = k + 1
+
+        sub = node.create_subscription(JointState, 'bench_pong', on_pong, qos)
+        node.create_timer(1.0 / opts.rate, tick)
+    ex: Any = EventsExecutor() if opts.executor == 'events' else SingleThreadedExecutor()
+    ex.add_node(node)
+    gc.collect()
+    gc.freeze()
+    deadline = time.monotonic() + opts.duration + 30.0
+    try:
+        while not done.done() and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)  # the loop the nodes use (ros_params.run_node)
+    finally:
+        if opts.role == 'ping' and st.get('w1'):
+            wall = (st['w1'] - st['w0']) * 1e-9
+            out['sent'] = st['k']
+            out['rate_hz'] = (st['k'] - 1) / wall if wall > 0 else None
+            out['cpu_percent'] = 100.0 * (st['c1'] - st['c0']) / wall if wall > 0 else None
+            out['returned'] = len(rtts)
+            p = _percentiles_us(rtts)
+            out['rtt_p50_us'], out['rtt_p99_us'] = p['p50'], p['p99']
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print(json.dumps(out), flush=True)
+    return 0 if done.done() else 1
+
+
+def _stop_procs(procs: list[subprocess.Popen[bytes]]) -> None:
+    import signal
+
+    for sig, wait in ((signal.SIGINT, 3.0), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+        alive = [p for p in procs if p.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(sig)
+        end = time.monotonic() + wait
+        while time.monotonic() < end and any(p.poll() is None for p in alive):
+            time.sleep(0.02)
+
+
+def measure_executor(kind: str, duration: float) -> dict[str, Any]:
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(_free_domain())
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    cmd = [sys.executable, '-m', _PROBE_MODULE, '--probe']
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        pong = subprocess.Popen([*cmd, 'pong', '--executor', kind], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                start_new_session=True)
+        procs.append(pong)
+        ping = subprocess.Popen([*cmd, 'ping', '--executor', kind, '--duration', str(duration)],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                start_new_session=True)
+        procs.append(ping)
+        timeout = duration + 40.0
+        out_ping, _ = ping.communicate(timeout=timeout)
+        out_pong, _ = pong.communicate(timeout=10.0)
+    except subprocess.TimeoutExpired:
+        return {'error': 'timed out'}
+    finally:
+        _stop_procs(procs)
+    try:
+        a = json.loads(out_ping.decode().strip().splitlines()[-1])
+        b = json.loads(out_pong.decode().strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return {'error': 'no result from the probe processes'}
+    cpu = [a.get('cpu_percent'), b.get('cpu_percent')]
+    return {
+        'rate_hz': _r(a.get('rate_hz')),
+        'rtt_p50_us': _r(a.get('rtt_p50_us'), 1),
+        'rtt_p99_us': _r(a.get('rtt_p99_us'), 1),
+        'returned': a.get('returned'),
+        'sent': a.get('sent'),
+        'cpu_percent': {'ping': _r(cpu[0], 1), 'pong': _r(cpu[1], 1)},
+        'cpu_percent_total': _r(sum(c for c in cpu if c is not None), 1)
+        if all(c is not None for c in cpu) else None,
+    }
+
+
+def measure_executors(duration: float) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for kind in _EXECUTORS:
+        _err(f'executor probe: {kind}, {duration:g} s at 1 kHz')
+        out[kind] = measure_executor(kind, duration)
+    s, e = out['single'].get('cpu_percent_total'), out['events'].get('cpu_percent_total')
+    out['cpu_ratio_single_over_events'] = _r(s / e, 2) if s and e else None
+    rs, re_ = out['single'].get('rate_hz'), out['events'].get('rate_hz')
+    out['rate_ratio_single_over_events'] = _r(rs / re_, 4) if rs and re_ else None
+    out['note'] = ('standalone probe: the nodes hard-wire the EventsExecutor '
+                   '(ros_params.run_node); both spin with spin_once(timeout_sec=0.1)')
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# eha run phases (bringup.main in-process; its Monitor also records receive times)
+def _period_monitor_class() -> Any:
+    from eha_control import bringup
+
+    class PeriodMonitor(bringup.Monitor):
+        """bringup's monitor, also keeping the receive time of every new ground-truth sample
+        (the sim publishes it right after joint_states in the same tick)."""
+
+        recv_ns: list[int]
+
+        def _on_truth(self, msg: Any) -> None:
+            now = time.monotonic_ns()
+            stamp = self.C.time_to_ns(msg.header.stamp)
+            if self.truth_last is None or stamp > self.truth_last:
+                self.recv_ns.append(now)
+            super()._on_truth(msg)
+
+    return PeriodMonitor
+
+
+def run_bringup(args: list[str], domain: int) -> tuple[int, dict[str, Any], list[int], str]:
+    """``eha run ARGS --json`` in this process; (exit code, result, receive times, stderr)."""
+    from eha_control import bringup
+
+    cls = _period_monitor_class()
+    recv: list[int] = []
+
+    def factory(*a: Any, **k: Any) -> Any:
+        m = cls.__new__(cls)
+        m.recv_ns = recv
+        m.__init__(*a, **k)
+        return m
+
+    saved = bringup.Monitor, os.environ.get('ROS_DOMAIN_ID')
+    # real files: the EventsExecutor calls faulthandler.enable(), which needs a fileno
+    out = tempfile.TemporaryFile('w+', encoding='utf-8')
+    err = tempfile.TemporaryFile('w+', encoding='utf-8')
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    bringup.Monitor = factory  # type: ignore[assignment, misc]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = bringup.main([*args, '--json'])
+    finally:
+        bringup.Monitor = saved[0]  # type: ignore[misc]
+        if saved[1] is None:
+            os.environ.pop('ROS_DOMAIN_ID', None)
+        else:
+            os.environ['ROS_DOMAIN_ID'] = saved[1]
+    out.seek(0)
+    err.seek(0)
+    text, err_text = out.read(), err.read()
+    out.close()
+    err.close()
+    try:
+        result = json.loads(text[text.index('{'):])
+    except ValueError:
+        result = {}
+    return rc, result, recv, err_text
+
+
+_LOOP_NODES = ('eha_sim', 'eha_controller', 'eha_reference')
+
+
+def measure_realtime(duration: float, record: bool, tmp: Path) -> dict[str, Any]:
+    args = ['--mode', 'realtime', '--duration', f'{duration:g}']
+    bag = tmp / f'bag_{time.monotonic_ns()}'
+    args += ['--bag', str(bag)] if record else ['--no-record']
+    rc, res, recv, err = run_bringup(args, _free_domain())
+    import numpy as np
+
+    periods = np.diff(np.asarray(recv, dtype=np.int64)).tolist() if len(recv) > 1 else []
+    p = _percentiles_us(periods)
+    cpu = {n: _r(v, 1) for n, v in (res.get('cpu_percent') or {}).items()}
+    loop = [cpu.get(n) for n in _LOOP_NODES]
+    us = (lambda v: None if v is None else round(v * 1e6, 1))  # noqa: E731
+    out = {
+        'status': res.get('status'),
+        'exit_code': rc,
+        'samples': res.get('sim_samples'),
+        'loop_rate_hz': _r(res.get('rate_hz')),
+        'period_p50_us': _r(p['p50'], 1),
+        'period_p99_us': _r(p['p99'], 1),
+        'period_max_us': _r(p['max'], 1),
+        'periods_measured': len(periods),
+        'rtt_p50_us': us(res.get('rtt_p50_s')),
+        'rtt_p99_us': us(res.get('rtt_p99_s')),
+        'rtt_max_us': us(res.get('rtt_max_s')),
+        'lost_commands': res.get('lost_commands'),
+        'missed_samples': res.get('missed_samples'),
+        'cpu_percent': cpu,
+        'cpu_percent_total': _r(sum(loop), 1) if all(v is not None for v in loop) else None,
+        'recorder': record,
+    }
+    _phase_health(out, res, err)
+    return out
+
+
+def measure_lockstep(duration: float) -> dict[str, Any]:
+    rc, res, _, err = run_bringup(['--mode', 'lockstep', '--duration', f'{duration:g}',
+                                   '--no-record'], _free_domain())
+    cpu = {n: _r(v, 1) for n, v in (res.get('cpu_percent') or {}).items()}
+    out = {
+        'status': res.get('status'),
+        'exit_code': rc,
+        'samples': res.get('sim_samples'),
+        'lockstep_samples_per_s': _r(res.get('rate_hz'), 1),
+        'cpu_percent': cpu,
+    }
+    _phase_health(out, res, err)
+    return out
+
+
+def _phase_health(out: dict[str, Any], res: dict[str, Any], err: str) -> None:
+    """A node that did not exit cleanly does not void a complete run's figures: its exit
+    code is reported (``node_exit_codes``) with the end of ``eha run``'s stderr."""
+    codes = res.get('exit_codes') or {}
+    bad = {n: c for n, c in codes.items() if c != 0}
+    if bad:
+        out['node_exit_codes'] = bad
+    if out['exit_code'] != 0:
+        out['stderr_tail'] = err.strip().splitlines()[-8:]
+        _err(f"eha run ({out['status']}): exit {out['exit_code']}"
+             + (f', nodes {bad}' if bad else ''))
+
+
+# ---------------------------------------------------------------------------------------
+def merge_runs(runs: list[Any]) -> Any:
+    """Median of every number over the runs (dicts merged key by key; others: the first)."""
+    first = runs[0]
+    if isinstance(first, dict):
+        return {k: merge_runs([r.get(k) for r in runs if isinstance(r, dict)])
+                for k in first}
+    nums = [r for r in runs if isinstance(r, (int, float)) and not isinstance(r, bool)
+            and math.isfinite(r)]
+    if nums and isinstance(first, (int, float)) and not isinstance(first, bool):
+        m = statistics.median(nums)
+        return m if isinstance(first, float) or m != int(m) else int(m)
+    if isinstance(first, str) and any(r != first for r in runs):
+        return '/'.join(str(r) for r in runs)  # e.g. 'complete/timeout'
+    return first
+
+
+def _targets(r: dict[str, Any]) -> dict[str, Any]:
+    rt = r.get('realtime') or {}
+
+    def ok(v: Any, test: Any) -> bool | None:
+        return None if v is None else bool(test(v))
+
+    return {
+        'realtime_1000hz_0.1pct': ok(rt.get('loop_rate_hz'), lambda v: abs(v - 1000) <= 1.0),
+        'realtime_0_lost': ok(rt.get('lost_commands'), lambda v: v == 0),
+        'rtt_p99_le_400us': ok(rt.get('rtt_p99_us'), lambda v: v <= 400),
+        'three_nodes_le_60pct': ok(rt.get('cpu_percent_total'), lambda v: v <= 60),
+        'lockstep_ge_5000': ok(r.get('lockstep_samples_per_s'), lambda v: v >= 5000),
+        'controller_step_le_3us': ok(r.get('controller_step_us'), lambda v: v <= 3),
+        'offline_ge_50x': ok(r.get('offline_realtime_factor'), lambda v: v >= 50),
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='eha bench', description='measure the loop against its '
+                                 'limits (realtime, lockstep, pure steps, executors); one JSON')
+    ap.add_argument('--duration', type=float, default=5.0, metavar='S',
+                    help='length of each realtime phase [s] (default 5); lockstep runs the '
+                    'same simulated time, the executor probe min(S, 2)')
+    ap.add_argument('--runs', type=int, default=1, metavar='N',
+                    help='repeat every phase N times and report medians (default 1)')
+    ap.add_argument('--json', action='store_true', help='JSON only on stdout (the default '
+                    'also prints JSON, indented)')
+    ap.add_argument('--no-ros', action='store_true', help='only the pure (in-process) figures')
+    ap.add_argument('--skip', action='append', default=[], metavar='PHASE',
+                    choices=('pure', 'executors', 'realtime', 'realtime_recorder', 'lockstep'),
+                    help='leave a phase out (repeatable)')
+    return ap
+
+
+def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    r: dict[str, Any] = {}
+    skip = set(opts.skip)
+    if opts.no_ros:
+        skip |= {'executors', 'realtime', 'realtime_recorder', 'lockstep'}
+    if 'pure' not in skip:
+        _err('pure: controller step, plant step, offline 2 s')
+        r.update(measure_pure())
+    if 'executors' not in skip:
+        r['executors'] = measure_executors(min(opts.duration, 2.0))
+    if 'realtime' not in skip:
+        _err(f'realtime, no recorder: {opts.duration:g} s')
+        r['realtime'] = measure_realtime(opts.duration, False, tmp)
+    if 'realtime_recorder' not in skip:
+        _err(f'realtime with the recorder: {opts.duration:g} s')
+        r['realtime_recorder'] = measure_realtime(opts.duration, True, tmp)
+    if 'lockstep' not in skip:
+        _err(f'lockstep: {opts.duration:g} simulated s')
+        ls = measure_lockstep(opts.duration)
+        r['lockstep'] = ls
+        r['lockstep_samples_per_s'] = ls['lockstep_samples_per_s']
+        r['lockstep_samples_per_s_one_process'] = None
+    return r
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv and argv[0] == '--probe':
+        return _probe_main(argv[1:])
+    opts = build_parser().parse_args(argv)
+    if not (opts.duration > 0 and math.isfinite(opts.duration)):
+        _err(f'--duration must be > 0 s, got {opts.duration}')
+        return 2
+    if opts.runs < 1:
+        _err(f'--runs must be >= 1, got {opts.runs}')
+        return 2
+    t0 = time.monotonic()
+    result: dict[str, Any] = {'machine': machine(), 'duration_s': opts.duration,
+                              'runs': opts.runs}
+    runs: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix='eha_bench_') as d:
+        for i in range(opts.runs):
+            if opts.runs > 1:
+                _err(f'run {i + 1} of {opts.runs}')
+            runs.append(_one_run(opts, Path(d)))
+    result.update(merge_runs(runs))
+    if 'lockstep' in result:
+        result['lockstep_one_process_note'] = (
+            'null: the nodes run only as separate processes (no composition in this package)')
+    result['targets'] = _targets(result)
+    result['machine']['load_average_at_end'] = [round(v, 2) for v in os.getloadavg()]
+    result['bench_wall_s'] = round(time.monotonic() - t0, 1)
+    if opts.runs > 1:
+        result['per_run'] = runs
+    print(json.dumps(result, indent=None if opts.json else 1))
+    failed = [n for n in ('realtime', 'realtime_recorder', 'lockstep')
+              if n in result and result[n].get('status') != 'complete']
+    if failed:
+        _err(f'phase(s) failed: {", ".join(failed)}')
+        return 1
+    return 0
+
+
+if __name__ == '__main__':  # pragma: no cover
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,71 @@
+"""``eha bench --duration 1 --json``: one JSON object with every figure, sane types and
+generous bounds (timing on this shared 2-core VM is noisy: no tight asserts)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip('rclpy')
+
+REPO = Path(__file__).resolve().parents[1]
+REALTIME_KEYS = ('loop_rate_hz', 'period_p50_us', 'period_p99_us', 'period_max_us',
+                 'rtt_p50_us', 'rtt_p99_us', 'lost_commands', 'cpu_percent',
+                 'cpu_percent_total')
+NODES = ('eha_sim', 'eha_controller', 'eha_reference')
+
+
+def _num(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def test_bench_json(tmp_path):
+    env = dict(os.environ)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.pop('ROS_DOMAIN_ID', None)
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'bench', '--duration', '1',
+                        '--json'], env=env, cwd=tmp_path, capture_output=True, text=True,
+                       timeout=150)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout)
+    print(json.dumps(m))
+
+    mach = m['machine']
+    assert mach['cores'] >= 1 and mach['python'].startswith('3.')
+    assert isinstance(mach['rclpy'], str) and len(mach['load_average_at_start']) == 3
+
+    for phase in ('realtime', 'realtime_recorder'):
+        rt = m[phase]
+        assert rt['status'] == 'complete', rt
+        for k in REALTIME_KEYS:
+            assert k in rt, (phase, k)
+        assert 500.0 < rt['loop_rate_hz'] < 1500.0, rt
+        assert 0.0 < rt['period_p50_us'] <= rt['period_p99_us'] <= rt['period_max_us'], rt
+        assert 500.0 < rt['period_p50_us'] < 2000.0, rt
+        assert 0.0 < rt['rtt_p50_us'] <= rt['rtt_p99_us'] < 1e6, rt
+        assert isinstance(rt['lost_commands'], int) and rt['lost_commands'] >= 0
+        for n in NODES:
+            assert _num(rt['cpu_percent'][n]) and 0.0 <= rt['cpu_percent'][n] < 200.0, rt
+        assert 0.0 < rt['cpu_percent_total'] < 400.0
+    assert 'eha_recorder' in m['realtime_recorder']['cpu_percent']
+    assert 'eha_recorder' not in m['realtime']['cpu_percent']
+
+    assert _num(m['lockstep_samples_per_s']) and m['lockstep_samples_per_s'] > 100.0
+    assert m['lockstep_samples_per_s_one_process'] is None
+
+    assert 0.0 < m['controller_step_us'] < 1000.0
+    assert 0.0 < m['sim_step_us'] < 1000.0
+    assert m['offline_realtime_factor'] > 1.0
+
+    ex = m['executors']
+    for kind in ('single', 'events'):
+        assert 200.0 < ex[kind]['rate_hz'] < 1500.0, ex
+        assert 0.0 < ex[kind]['cpu_percent_total'] < 400.0, ex
+    assert ex['cpu_ratio_single_over_events'] > 0.0
+    assert set(m['targets']) >= {'realtime_0_lost', 'controller_step_le_3us'}
+    assert m['bench_wall_s'] < 150.0
