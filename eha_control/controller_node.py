@@ -177,7 +177,11 @@ class ControllerNode(Node):
         self.values.update(changed)
         self._build()
         new = self.ctrl
-        new.observer.z, new.observer._primed = old.observer.z, old.observer._primed  # noqa: SLF001
+        # the observer's integrator state carries over (private flag read defensively);
+        # anything else the law keeps (e.g. an adaptive estimate) starts afresh
+        new.observer.z = old.observer.z
+        if hasattr(old.observer, '_primed'):
+            new.observer._primed = old.observer._primed  # noqa: SLF001
         new.u_prev, new.mL_hat = old.u_prev, old.mL_hat
         if len(new.pending) == len(old.pending):
             new.pending = old.pending
