@@ -36,6 +36,8 @@ from eha_control import params as P
 __all__ = ['Monitor', 'ProcessSpec', 'build_parser', 'choose_domain_id', 'main',
            'process_specs', 'ros_arg']
 
+#: the plant side: when it dies the run cannot go on (its end is still waited for)
+PLANT_PROCESSES = frozenset({'eha_sim', 'eha_emulator'})
 _STOP_SIGNALS = ((signal.SIGINT, 10.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0))
 
 
@@ -399,6 +401,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     gc.collect()
     gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
     procs: dict[str, subprocess.Popen[bytes]] = {}
+    died: dict[str, int | None] = {}  #: processes that ended before the run did
     logs: dict[str, Any] = {}
     cpu: dict[str, float | None] = {}
     cpu0: dict[str, float | None] = {}  #: CPU time when the first sample arrived
@@ -424,12 +427,18 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         while True:
             time.sleep(0.1)
             now = time.monotonic()
-            dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
-            if dead:
-                status = 'node failed'
-                for n, rc in dead.items():
-                    print(f'eha run: {n} exited with code {rc}', file=err)
+            # a node that dies is reported once; the others (and the recorder) keep running
+            # to the end of the run: the plant's watchdog takes over from a dead controller
+            for n, p in procs.items():
+                if n not in died and p.poll() is not None:
+                    died[n] = p.returncode
+                    print(f'eha run: {n} died (exit code {p.returncode}); the other nodes '
+                          'keep running until the end of the run', file=err)
+            if len(died) == len(procs):
                 break
+            if died.keys() & PLANT_PROCESSES and (
+                    lockstep or t_first is None or now - t_first >= opts.duration + 0.5):
+                break  # no plant, no samples: the run ends at its planned end
             if summary_file.exists():
                 # the sim is done; give the monitor a moment for the last messages
                 end = now + 2.0
@@ -465,6 +474,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                 status = 'stalled'
                 print('eha run: no samples for 15 s: the loop stalled', file=err)
                 break
+        if died:
+            status = 'node failed'
     except KeyboardInterrupt:
         status = 'interrupted'
         print('eha run: interrupted, stopping the nodes', file=err)
@@ -493,6 +504,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         n: (100.0 * (c - (cpu0.get(n) or 0.0)) / wall if c is not None and wall > 0 else None)
         for n, c in cpu.items()}
     result['exit_codes'] = codes
+    result['died'] = sorted(died)  #: processes that ended before the run did
     if bag is not None:  # --- eha_recorder (issue 4): report of the bag, paths printed
         result.update(recording.finish(bag, params_file, err))
     if opts.json:

@@ -1,0 +1,204 @@
+"""Helpers for the safety and driver tests (test/test_safety_*.py, test/test_driver*.py).
+
+Real processes, real DDS, like ``ros_util`` — but in ROS_DOMAIN_ID 50-69 (this suite's own
+range), each test its own domain and its own ``rclpy`` Context; every process is ended.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from ros_util import REPO, STABLE_SETS, params_with, write_params  # noqa: F401
+
+DOMAINS = range(50, 70)
+
+
+def env(domain: int) -> dict[str, str]:
+    assert domain in DOMAINS, 'safety/driver tests use ROS_DOMAIN_ID 50-69'
+    e = dict(os.environ)
+    e['ROS_DOMAIN_ID'] = str(domain)
+    e['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    e.pop('ROS_STATIC_PEERS', None)
+    e['PYTHONPATH'] = os.pathsep.join(
+        [str(REPO)] + [p for p in e.get('PYTHONPATH', '').split(os.pathsep) if p])
+    e['PYTHONUNBUFFERED'] = '1'
+    return e
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """One process (own session, log file); ``stop()`` SIGINT -> SIGTERM -> SIGKILL."""
+
+    def __init__(self, name: str, cmd: list[str], domain: int, log_dir: Path) -> None:
+        self.name = name
+        self.log_path = log_dir / f'{name}.log'
+        self._log = self.log_path.open('wb')
+        self.proc = subprocess.Popen(cmd, env=env(domain), stdout=self._log,
+                                     stderr=subprocess.STDOUT, start_new_session=True,
+                                     cwd=REPO)
+
+    @classmethod
+    def node(cls, name: str, module: str, params: Path, domain: int, log_dir: Path,
+             *ros: str, lockstep: bool = False) -> Proc:
+        cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params),
+               '-p', f'use_sim_time:={"true" if lockstep else "false"}', *ros]
+        return cls(name, cmd, domain, log_dir)
+
+    def output(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text(encoding='utf-8', errors='replace')
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            self.proc.wait(10.0)
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0),
+                          (signal.SIGKILL, 3.0)):
+            if self.proc.poll() is not None:
+                break
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(wait)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+        self._log.close()
+        return self.proc.returncode
+
+
+def stop_all(procs: Iterable[Proc]) -> dict[str, int | None]:
+    return {p.name: p.stop() for p in procs}
+
+
+def children(pid: int) -> dict[int, str]:
+    """{child pid: command line} of a process (Linux /proc)."""
+    out = {}
+    try:
+        kids = Path(f'/proc/{pid}/task/{pid}/children').read_text().split()
+    except OSError:
+        return out
+    for k in kids:
+        try:
+            out[int(k)] = Path(f'/proc/{k}/cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except OSError:
+            pass
+    return out
+
+
+class Listener:
+    """In-test rclpy node (own Context): subscriptions saving (receive time ns, msg),
+    publishers and service clients on demand."""
+
+    def __init__(self, domain: int, topics: Iterable[Any] = (), depth: int = 10000) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.experimental import EventsExecutor
+        from rclpy.qos import QoSProfile
+
+        assert domain in DOMAINS
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node('eha_safety_test', context=self.context)
+        self.messages: dict[str, list[tuple[int, Any]]] = {}
+        self.lock = threading.Lock()
+        for topic in topics:
+            q = topic.qos()
+            qos = QoSProfile(history=q.history, depth=max(depth, q.depth),
+                             reliability=q.reliability, durability=q.durability)
+            self.messages[topic.name] = []
+            self.node.create_subscription(topic.type, topic.name, self._saver(topic.name), qos)
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _saver(self, name: str) -> Any:
+        def save(msg: Any) -> None:
+            t = time.time_ns()
+            with self.lock:
+                self.messages[name].append((t, msg))
+        return save
+
+    def _spin(self) -> None:
+        while not self._stop and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def publisher(self, topic: Any) -> Any:
+        return self.node.create_publisher(topic.type, topic.name, topic.qos())
+
+    def get(self, name: str) -> list[tuple[int, Any]]:
+        with self.lock:
+            return list(self.messages[name])
+
+    def msgs(self, name: str) -> list[Any]:
+        return [m for _, m in self.get(name)]
+
+    def wait_until(self, name: str, done: Any, timeout: float) -> list[Any]:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            got = self.msgs(name)
+            if done(got):
+                return got
+            time.sleep(0.02)
+        return self.msgs(name)
+
+    def call(self, service: Any, timeout: float = 10.0) -> Any:
+        cli = self.node.create_client(service.type, service.name)
+        if not cli.wait_for_service(timeout_sec=timeout):
+            msg = f'service {service.name} not available'
+            raise TimeoutError(msg)
+        fut = cli.call_async(service.type.Request())
+        end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < end:
+            time.sleep(0.01)
+        return fut.result()
+
+    def close(self) -> None:
+        import rclpy
+
+        self._stop = True
+        self.thread.join(5.0)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self) -> Listener:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def diag_values(msgs: list[Any], name_prefix: str) -> dict[str, str]:
+    """Key/values of the newest /diagnostics status whose name starts with ``name_prefix``."""
+    for m in reversed(msgs):
+        for st in m.status:
+            if st.name.startswith(name_prefix):
+                out = {kv.key: kv.value for kv in st.values}
+                out['_level'] = str(int.from_bytes(st.level, 'little') if isinstance(
+                    st.level, bytes) else int(st.level))
+                out['_message'] = st.message
+                return out
+    return {}

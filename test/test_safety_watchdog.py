@@ -1,0 +1,117 @@
+"""Command watchdog in real processes: ``eha run`` (realtime, recording) with the controller
+killed by SIGKILL mid-run.  From the bag: the plant applies 0 A within 6 ms of the last command
+it received (+ the tick granularity), latched to the end; the position drift stays bounded;
+``eha run`` keeps the plant and the recorder running, names the dead node, exits 1."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from safety_util import REPO, STABLE_SETS, children, env, params_with, write_params
+
+pytest.importorskip('rclpy')
+
+from eha_msgs_py import contract as C  # noqa: E402
+
+DOMAIN = 51
+DURATION = 4.0
+
+
+def _bag_messages(bag, topics):
+    from rclpy.serialization import deserialize_message
+
+    from eha_control.bag import open_messages
+
+    def norm(name):
+        return '/' + name.lstrip('/')
+
+    it, _info = open_messages(bag, [norm(t) for t in topics])
+    types = {norm(t.name): t.type for t in C.TOPICS}
+    out = {t: [] for t in topics}
+    back = {norm(t): t for t in topics}
+    for topic, _msgtype, log_ns, raw in it:
+        out[back[topic]].append((log_ns, deserialize_message(bytes(raw), types[topic])))
+    return out
+
+
+def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path):
+    values = params_with(STABLE_SETS + ('eha_sim.seed=5', 'eha_reference.profile=step'))
+    pf = write_params(tmp_path / 'p.yaml', values)
+    bag = tmp_path / 'bag'
+    logs = tmp_path / 'logs'
+    cmd = [sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf), '--mode',
+           'realtime', '--duration', str(DURATION), '--bag', str(bag), '--log-dir', str(logs),
+           '--json']
+    proc = subprocess.Popen(cmd, env=env(DOMAIN), cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    killed_at = None
+    try:
+        seen = ''
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:  # until the loop runs: 't = 0.5 s' or later
+            line = proc.stderr.readline()
+            if not line:
+                break
+            seen += line
+            got = re.search(r't = +([0-9.]+) s', line)
+            if got and float(got.group(1)) >= 0.5:
+                break
+        time.sleep(0.7)  # the step is done (0.2-0.5 s): holding 10 mm against the load
+        ctrl = [pid for pid, c in children(proc.pid).items() if 'controller_node' in c]
+        assert len(ctrl) == 1, (children(proc.pid), seen)
+        os.kill(ctrl[0], signal.SIGKILL)
+        killed_at = time.time_ns()
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    err = seen + err
+    assert proc.returncode == 1, err[-3000:]
+    assert 'eha_controller died' in err, err[-3000:]
+    result = json.loads(out)
+    assert result['died'] == ['eha_controller'], result
+    assert result['exit_codes']['eha_sim'] == 0 and result['exit_codes']['eha_recorder'] == 0
+    summary = json.loads((logs / 'sim_summary.json').read_text())
+    assert summary['done'] and summary['watchdog_trips'] >= 1
+    assert summary['watchdog_tripped'] and summary['safety_state'] == 'watchdog'
+
+    m = _bag_messages(bag, [C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name, C.GROUND_TRUTH.name])
+    cmds = m[C.VALVE_COMMAND.name]
+    applied = sorted((C.time_to_ns(a.header.stamp), a.effort[0])
+                     for _, a in m[C.APPLIED_CURRENT.name])
+    assert cmds and applied
+    last_log, last_cmd = max(cmds, key=lambda x: C.time_to_ns(x[1].header.stamp))
+    last_stamp = C.time_to_ns(last_cmd.header.stamp)
+    assert killed_at - 0.5e9 < last_log < killed_at + 0.5e9  # the commands stopped at the kill
+    after = [(s, u) for s, u in applied if s > last_stamp]
+    zero = [i for i, (_, u) in enumerate(after) if u == 0.0]
+    assert zero, 'no zero current after the last command'
+    t_zero = after[zero[0]][0]
+    assert all(u == 0.0 for _, u in after[zero[0]:]), 'the watchdog latches until commands resume'
+    # trip latency: first interval at 0 A minus the receipt of the last command (recorder
+    # receive time, same host clock): 5 ms timeout + up to one 1 ms tick (+ loose slack for
+    # this shared VM's scheduling)
+    latency_s = (t_zero - last_log) * 1e-9
+    sim_latency = summary['last_trip_latency_s']
+    # drift over the rest of the run with the valve at 0 A
+    truth = sorted((C.time_to_ns(g.header.stamp), g.position[0])
+                   for _, g in m[C.GROUND_TRUTH.name])
+    x_trip = [x for s, x in truth if s >= t_zero]
+    drift = max(abs(x - x_trip[0]) for x in x_trip)
+    held_s = (x_trip and (truth[-1][0] - t_zero) * 1e-9)
+    print(json.dumps({'trip_latency_from_bag_s': latency_s, 'trip_latency_in_sim_s': sim_latency,
+                      'samples_after_last_command_before_zero': zero[0],
+                      'drift_m': drift, 'held_s': held_s}))
+    assert sim_latency is not None and 0.005 <= sim_latency <= 0.0065 + 0.004
+    assert latency_s < 0.006 + 0.004, latency_s
+    assert held_s > 1.0
+    assert drift < 1e-3, drift  # valve closed: the oil column holds the load (leakage only)
