@@ -162,9 +162,15 @@ class Monitor:
         # controller_state first; sim/ground_truth only once that one has matched the
         # controller: the sim starts when it sees our ground-truth subscription, so by then
         # both are matched and no sample of either topic is missed (volatile durability).
+        # raw subscriptions: the values are read straight from the CDR bytes (about half the
+        # receive cost of building Python messages, and this process shares the 2 cores)
+        gt = [n for n, _ in C.GROUND_TRUTH_SIGNALS]
+        cs = [n for n, _ in C.CONTROLLER_SIGNALS]
+        self._i_x1, self._i_mL = gt.index('x1'), gt.index('mL')
+        self._i_x1d, self._i_u, self._i_mL_hat = cs.index('x1d'), cs.index('u'), cs.index('mL_hat')
         self._ctrl_sub = self.node.create_subscription(
             C.CONTROLLER_STATE.type, C.CONTROLLER_STATE.name, self._on_ctrl,
-            C.CONTROLLER_STATE.qos())
+            C.CONTROLLER_STATE.qos(), raw=True)
         self._truth_sub: Any = None
         self._matched_at: float | None = None
         self.truth_first: int | None = None
@@ -188,7 +194,8 @@ class Monitor:
         if now - self._matched_at >= 0.5:
             C = self.C
             self._truth_sub = self.node.create_subscription(
-                C.GROUND_TRUTH.type, C.GROUND_TRUTH.name, self._on_truth, C.GROUND_TRUTH.qos())
+                C.GROUND_TRUTH.type, C.GROUND_TRUTH.name, self._on_truth, C.GROUND_TRUTH.qos(),
+                raw=True)
             self._arm_timer.cancel()
 
     def _spin(self) -> None:
@@ -207,9 +214,9 @@ class Monitor:
             self.sum_sq += e * e
             self.n_sq += 1
 
-    def _on_truth(self, msg: Any) -> None:
-        stamp = self.C.time_to_ns(msg.header.stamp)
-        x1, mL = msg.position[0], msg.position[3]
+    def _on_truth(self, data: bytes) -> None:
+        stamp, p = self.C.read_signals_cdr(data)
+        x1, mL = p[self._i_x1], p[self._i_mL]
         with self.lock:
             if self.truth_last is None or stamp > self.truth_last:
                 self.truth_count += 1
@@ -222,15 +229,15 @@ class Monitor:
             else:
                 self._join(stamp, x1, mL, *c)
 
-    def _on_ctrl(self, msg: Any) -> None:
-        stamp = self.C.time_to_ns(msg.header.stamp)
-        p = msg.position  # e1, x1d, mL_hat, tau_L_hat, x3_star, u
+    def _on_ctrl(self, data: bytes) -> None:
+        stamp, p = self.C.read_signals_cdr(data)
+        c = (p[self._i_x1d], p[self._i_u], p[self._i_mL_hat])
         with self.lock:
             t = self.truth.pop(stamp, None)
             if t is None:
-                self.ctrl[stamp] = (p[1], p[5], p[2])
+                self.ctrl[stamp] = c
             else:
-                self._join(stamp, t[0], t[1], p[1], p[5], p[2])
+                self._join(stamp, t[0], t[1], *c)
 
     def progress(self) -> tuple[int, float | None]:
         with self.lock:

@@ -57,6 +57,7 @@ __all__ = [
     'read_command',
     'read_reference',
     'read_signals',
+    'read_signals_cdr',
     'read_state',
     'time_to_ns',
 ]
@@ -335,6 +336,38 @@ def make_signals(stamp_ns: int, names: tuple[tuple[str, str], ...],
 
 def read_signals(msg: JointState) -> tuple[int, dict[str, float]]:
     return (time_to_ns(msg.header.stamp), dict(zip(msg.name, msg.position)))
+
+
+def read_signals_cdr(data: bytes) -> tuple[int, tuple[float, ...]]:
+    """(stamp_ns, position values) straight from a serialized ``JointState`` (a subscription
+    with ``raw=True``): about half the receive cost of building the Python message, for
+    monitors of the observation topics.  Little-endian CDR as rmw_fastrtps writes it;
+    ``ContractError`` for anything else or a truncated buffer."""
+    import struct
+
+    try:
+        if data[0:2] != b'\x00\x01':
+            msg = f'not little-endian CDR (encapsulation {bytes(data[0:2])!r})'
+            raise ContractError(msg)
+        body = memoryview(data)[4:]
+        sec, nsec, n = struct.unpack_from('<iII', body, 0)
+        off = 12 + n  # frame_id
+        off += -off % 4
+        (count,) = struct.unpack_from('<I', body, off)
+        off += 4
+        for _ in range(count):  # names
+            off += -off % 4
+            (n,) = struct.unpack_from('<I', body, off)
+            off += 4 + n
+        off += -off % 4
+        (count,) = struct.unpack_from('<I', body, off)
+        off += 4
+        off += -off % 8
+        values = struct.unpack_from(f'<{count}d', body, off)
+    except struct.error as exc:
+        msg = f'truncated JointState CDR: {exc}'
+        raise ContractError(msg) from None
+    return (sec * 1_000_000_000 + nsec, values)
 
 
 def markdown_table() -> str:

@@ -114,3 +114,19 @@ def test_domain_and_throttle():
     assert 1 <= choose_domain_id() <= 100
     th = Throttle(10.0)
     assert th('a') and not th('a') and th('b')
+
+
+def test_signals_from_cdr_match_the_message():
+    from rclpy.serialization import serialize_message
+
+    from eha_msgs_py import contract as C
+
+    for names, values, frame in ((C.GROUND_TRUTH_SIGNALS, [0.01, -0.2, 3.0e6, 98.0, 1.5], ''),
+                                 (C.CONTROLLER_SIGNALS, [1e-6, 2e-3, 90.0, 5.0, 1e5, 0.01],
+                                  'odd_len')):
+        msg = C.make_signals(1_234_567_890_123, names, values)
+        msg.header.frame_id = frame
+        data = serialize_message(msg)
+        assert C.read_signals_cdr(data) == (1_234_567_890_123, tuple(values))
+        with pytest.raises(C.ContractError):
+            C.read_signals_cdr(data[:40])
