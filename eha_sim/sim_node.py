@@ -288,7 +288,10 @@ class PlantNode(Node):
     def _on_estop_reset(self, _request: Any, response: Any) -> Any:
         ok, text = self.safety.reset_estop()
         response.success, response.message = ok, text
-        (self.get_logger().info if ok else self.get_logger().warning)(f'estop_reset: {text}')
+        if ok:  # (rclpy: one call site, one severity)
+            self.get_logger().info(f'estop_reset: {text}')
+        else:
+            self.get_logger().warning(f'estop_reset: {text}')
         return response
 
     # -- start-up -----------------------------------------------------------------------

@@ -165,7 +165,10 @@ class Listener:
         return self.msgs(name)
 
     def call(self, service: Any, timeout: float = 10.0) -> Any:
-        cli = self.node.create_client(service.type, service.name)
+        clients = self.__dict__.setdefault('_clients', {})
+        cli = clients.get(service.name)
+        if cli is None:
+            cli = clients[service.name] = self.node.create_client(service.type, service.name)
         if not cli.wait_for_service(timeout_sec=timeout):
             msg = f'service {service.name} not available'
             raise TimeoutError(msg)

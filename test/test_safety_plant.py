@@ -1,0 +1,177 @@
+"""The plant node's safety layer in a real sim process (realtime), the test acting as the
+controller: malformed/stale/future commands are rejected, counted and never applied (fuzz);
+saturation, velocity limit and position soft limit on ``applied_current`` and
+``/diagnostics``; the e-stop latches 0 A until ``estop_reset`` (refused while asserted)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import pytest
+
+from safety_util import STABLE_SETS, Listener, Proc, diag_values, params_with, write_params
+
+pytest.importorskip('rclpy')
+
+from eha_msgs_py import contract as C  # noqa: E402
+
+DOMAIN = 52
+JOINT = 'eha_joint'
+
+
+def _cmd(stamp_ns, names, effort):
+    m = C.JointState()
+    m.header.stamp = C.ns_to_time(max(0, stamp_ns))
+    m.name = list(names)
+    m.effort = [float(e) for e in effort]
+    return m
+
+
+def fuzz_messages(latest_ns, dt_ns):
+    """(kind, message) with a large current in every malformed form."""
+    u = 0.04
+    return [
+        ('nan', _cmd(latest_ns, [JOINT], [math.nan])),
+        ('inf', _cmd(latest_ns, [JOINT], [math.inf])),
+        ('-inf', _cmd(latest_ns, [JOINT], [-math.inf])),
+        ('no effort', _cmd(latest_ns, [JOINT], [])),
+        ('two efforts', _cmd(latest_ns, [JOINT], [u, u])),
+        ('unknown joint', _cmd(latest_ns, ['other_joint'], [u])),
+        ('no names', _cmd(latest_ns, [], [u])),
+        ('future', _cmd(latest_ns + 1000 * dt_ns, [JOINT], [u])),
+        ('near future', _cmd(latest_ns + 50 * dt_ns, [JOINT], [u])),
+        ('far past', _cmd(latest_ns - 10_000_000_000, [JOINT], [u])),
+        ('stale', _cmd(latest_ns - 100 * dt_ns, [JOINT], [u])),
+        ('off grid', _cmd(latest_ns + 1, [JOINT], [u])),
+        ('zero stamp', _cmd(0, [JOINT], [u])),
+    ]
+
+
+class Responder:
+    """Answers every joint_states sample with ``self.u`` (None: silent)."""
+
+    def __init__(self, lis):
+        self.u = None
+        self.pub = lis.publisher(C.VALVE_COMMAND)
+        self.latest = 0
+        self.x = (0.0, 0.0)
+        lis.node.create_subscription(C.JOINT_STATES.type, C.JOINT_STATES.name, self.on_state,
+                                     C.JOINT_STATES.qos())
+
+    def on_state(self, msg):
+        self.latest = C.time_to_ns(msg.header.stamp)
+        self.x = (msg.position[0], msg.velocity[0])
+        if self.u is not None:
+            self.pub.publish(C.make_command(self.latest, JOINT, self.u))
+
+
+def _applied_since(lis, t_ns):
+    return [m.effort[0] for t, m in lis.get(C.APPLIED_CURRENT.name) if t >= t_ns]
+
+
+def _wait_diag(lis, key, pred, timeout=5.0):
+    end = time.monotonic() + timeout
+    d = {}
+    while time.monotonic() < end:
+        d = diag_values(lis.msgs(C.DIAGNOSTICS.name), 'eha_sim')
+        if key in d and pred(d[key]):
+            return d
+        time.sleep(0.1)
+    return d
+
+
+def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
+    values = params_with(STABLE_SETS + ('eha_sim.seed=2',))
+    pf = write_params(tmp_path / 'p.yaml', values)
+    sim = Proc.node('eha_sim', 'eha_sim.sim_node', pf, DOMAIN, tmp_path,
+                    '-p', 'velocity_limit:=0.02', '-p', 'position_min:=-0.004',
+                    '-p', f'summary_file:={tmp_path / "summary.json"}')
+    report = {}
+    try:
+        with Listener(DOMAIN, [C.APPLIED_CURRENT, C.DIAGNOSTICS]) as lis:
+            r = Responder(lis)
+            estop = lis.publisher(C.ESTOP)
+            end = time.monotonic() + 30
+            while not lis.msgs(C.APPLIED_CURRENT.name) and time.monotonic() < end:
+                time.sleep(0.05)
+            assert lis.msgs(C.APPLIED_CURRENT.name), sim.output()[-2000:]
+            dt_ns = 1_000_000
+
+            # 1. fuzz: no valid command at all, every bad one with 0.04 A
+            t0 = time.time_ns()
+            sent = {}
+            n_kinds = len(fuzz_messages(0, dt_ns))
+            for _ in range(15):
+                for i in range(n_kinds):  # stamps from the newest sample, just before sending
+                    kind, msg = fuzz_messages(r.latest, dt_ns)[i]
+                    r.pub.publish(msg)
+                    sent[kind] = sent.get(kind, 0) + 1
+                    time.sleep(0.003)
+            n_sent = sum(sent.values())
+            d = _wait_diag(lis, 'rejected_total', lambda v: int(v) >= n_sent)
+            time.sleep(0.2)
+            applied = _applied_since(lis, t0)
+            assert applied and all(a == 0.0 for a in applied), 'a bad command was applied'
+            assert int(d.get('rejected_total', -1)) == n_sent, (d, sent)
+            assert sim.alive()
+            report['fuzz_sent'] = n_sent
+            report['fuzz_rejected'] = {k: v for k, v in d.items() if k.startswith('rejected')}
+
+            # 2. saturation + velocity limit: -1 A asked, -0.05 A (i_max) or 0 A applied
+            t1 = time.time_ns()
+            r.u = -1.0
+            time.sleep(0.25)
+            a = _applied_since(lis, t1)
+            assert min(a) == pytest.approx(-0.05) and max(a) <= 0.0
+            d = _wait_diag(lis, 'velocity_limited', lambda v: int(v) > 0)
+            assert int(d['saturated']) > 0 and int(d['velocity_limited']) > 0, d
+
+            # 3. position soft limit: at x1 <= -4 mm a negative current is refused ...
+            end = time.monotonic() + 10
+            while r.x[0] > -0.0045 and time.monotonic() < end:
+                time.sleep(0.02)
+            r.u = -0.01
+            time.sleep(0.2)
+            t2 = time.time_ns()
+            time.sleep(0.1)
+            assert r.x[0] <= -0.004, r.x
+            assert set(_applied_since(lis, t2)) == {0.0}
+            d = _wait_diag(lis, 'position_limited', lambda v: int(v) > 0)
+            assert int(d['position_limited']) > 0
+            # ... and one driving back inside passes
+            r.u = 0.002
+            time.sleep(0.1)
+            assert 0.002 in _applied_since(lis, time.time_ns() - 50_000_000)
+
+            # 4. e-stop: latched 0 A, reset refused while asserted, then accepted
+            r.u = 0.001
+            estop.publish(C.ESTOP.type(data=True))
+            time.sleep(0.2)
+            t3 = time.time_ns()
+            time.sleep(0.2)
+            assert set(_applied_since(lis, t3)) == {0.0}
+            res = lis.call(C.ESTOP_RESET)
+            assert not res.success and 'asserted' in res.message
+            estop.publish(C.ESTOP.type(data=False))
+            time.sleep(0.2)
+            t4 = time.time_ns()
+            time.sleep(0.1)
+            assert set(_applied_since(lis, t4)) == {0.0}, 'still latched after data=false'
+            d = _wait_diag(lis, 'estop_latched', lambda v: v == 'True')
+            assert d['safety_state'] == 'estop' and d['_level'] == '1', d  # WARN
+            res = lis.call(C.ESTOP_RESET)
+            assert res.success, res.message
+            time.sleep(0.2)
+            assert 0.001 in _applied_since(lis, time.time_ns() - 100_000_000)
+            r.u = None
+    finally:
+        code = sim.stop()
+    assert code == 0, sim.output()[-3000:]
+    out = sim.output()
+    assert 'Traceback' not in out and 'rejected valve_command' in out and 'E-STOP' in out
+    summary = json.loads((tmp_path / 'summary.json').read_text())
+    report.update({k: summary[k] for k in ('saturated', 'velocity_limited', 'position_limited',
+                                           'estop_samples', 'watchdog_trips')})
+    print(json.dumps(report))
