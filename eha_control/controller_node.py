@@ -121,10 +121,14 @@ class ControllerNode(Node):
                                              C.VALVE_COMMAND.qos())
         self.pub_state = self.create_publisher(C.CONTROLLER_STATE.type, C.CONTROLLER_STATE.name,
                                                C.CONTROLLER_STATE.qos())
+        # raw subscriptions read by the contract's CDR readers: a 20-point preview costs
+        # ~35 us that way instead of ~150 us as a Python message (same checks either way)
         self.sub_ref = self.create_subscription(C.REFERENCE.type, C.REFERENCE.name,
-                                                self._on_reference, C.REFERENCE.qos())
+                                                self._on_reference, C.REFERENCE.qos(),
+                                                raw=True)
         self.sub_state = self.create_subscription(C.JOINT_STATES.type, C.JOINT_STATES.name,
-                                                  self._on_state, C.JOINT_STATES.qos())
+                                                  self._on_state, C.JOINT_STATES.qos(),
+                                                  raw=True)
         self._set_clock = None
         if self.lockstep:
             self._clock_from_states()
@@ -188,9 +192,9 @@ class ControllerNode(Node):
         self.get_logger().info(f'parameters changed: {changed}')
 
     # -- inputs -------------------------------------------------------------------------
-    def _on_reference(self, msg: Any) -> None:
+    def _on_reference(self, data: bytes) -> None:
         try:
-            samples = C.read_reference(msg, self.joint)
+            samples = C.read_reference_cdr(data, self.joint)
         except C.ContractError as exc:
             if self.throttle('t1'):
                 self.get_logger().warning(f'bad reference: {exc}')
@@ -201,9 +205,9 @@ class ControllerNode(Node):
         else:
             self.refs.prune(self.last_stamp if self.last_stamp is not None else 0)
 
-    def _on_state(self, msg: Any) -> None:
+    def _on_state(self, data: bytes) -> None:
         try:
-            stamp, y1, y2, force = C.read_state(msg, self.joint)
+            stamp, y1, y2, force = C.read_state_cdr(data, self.joint)
         except C.ContractError as exc:
             if self.throttle('t2'):
                 self.get_logger().warning(f'bad joint_states: {exc}')
@@ -214,7 +218,7 @@ class ControllerNode(Node):
                 self.pub_cmd.publish(self._cmd_msg)  # re-published sample: same answer
             return
         if self._set_clock is not None:
-            self._clock_msg.clock = msg.header.stamp
+            self._clock_msg.clock = C.ns_to_time(stamp)
             self._set_clock(self._clock_msg)
         if self.origin_ns is None:
             self.origin_ns = stamp

@@ -57,7 +57,10 @@ __all__ = [
     'read_command',
     'read_reference',
     'read_signals',
+    'read_command_cdr',
+    'read_reference_cdr',
     'read_signals_cdr',
+    'read_state_cdr',
     'read_state',
     'time_to_ns',
 ]
@@ -338,36 +341,159 @@ def read_signals(msg: JointState) -> tuple[int, dict[str, float]]:
     return (time_to_ns(msg.header.stamp), dict(zip(msg.name, msg.position)))
 
 
+class _Cdr:
+    """Minimal little-endian CDR reader (XCDR1, as rmw_fastrtps serialises ROS 2 messages)."""
+
+    __slots__ = ('body', 'off')
+
+    def __init__(self, data: bytes) -> None:
+        if bytes(data[0:2]) != b'\x00\x01':
+            msg = f'not little-endian CDR (encapsulation {bytes(data[0:2])!r})'
+            raise ContractError(msg)
+        self.body = memoryview(data)[4:]
+        self.off = 0
+
+    def u32(self) -> int:
+        self.off += -self.off % 4
+        (v,) = _U32.unpack_from(self.body, self.off)
+        self.off += 4
+        return v
+
+    def time_ns(self) -> int:
+        self.off += -self.off % 4
+        sec, nsec = _TIME.unpack_from(self.body, self.off)
+        self.off += 8
+        return sec * 1_000_000_000 + nsec
+
+    def string(self) -> str:
+        n = self.u32()
+        s = bytes(self.body[self.off:self.off + n - 1]).decode()
+        self.off += n
+        return s
+
+    def strings(self) -> list[str]:
+        return [self.string() for _ in range(self.u32())]
+
+    def skip_string(self) -> None:
+        n = self.u32()
+        self.off += n
+
+    def doubles(self) -> tuple[float, ...]:
+        n = self.u32()
+        if not n:
+            return ()
+        self.off += -self.off % 8
+        v = _struct.unpack_from(f'<{n}d', self.body, self.off)
+        self.off += 8 * n
+        return v
+
+
+import struct as _struct  # noqa: E402
+
+_U32 = _struct.Struct('<I')
+_TIME = _struct.Struct('<iI')
+_D1 = _struct.Struct('<d')
+
+
+def _cdr(what: str, fn: Any, data: bytes) -> Any:
+    try:
+        return fn(_Cdr(data))
+    except (_struct.error, UnicodeDecodeError, IndexError) as exc:
+        msg = f'{what}: malformed CDR: {exc}'
+        raise ContractError(msg) from None
+
+
+def _joint_state_cdr(r: _Cdr) -> tuple[int, list[str], tuple, tuple, tuple]:
+    stamp = r.time_ns()
+    r.skip_string()  # frame_id
+    names = r.strings()
+    return stamp, names, r.doubles(), r.doubles(), r.doubles()
+
+
 def read_signals_cdr(data: bytes) -> tuple[int, tuple[float, ...]]:
     """(stamp_ns, position values) straight from a serialized ``JointState`` (a subscription
     with ``raw=True``): about half the receive cost of building the Python message, for
     monitors of the observation topics.  Little-endian CDR as rmw_fastrtps writes it;
     ``ContractError`` for anything else or a truncated buffer."""
-    import struct
+    stamp, _, pos, _, _ = _cdr('JointState', _joint_state_cdr, data)
+    return (stamp, pos)
 
-    try:
-        if data[0:2] != b'\x00\x01':
-            msg = f'not little-endian CDR (encapsulation {bytes(data[0:2])!r})'
-            raise ContractError(msg)
-        body = memoryview(data)[4:]
-        sec, nsec, n = struct.unpack_from('<iII', body, 0)
-        off = 12 + n  # frame_id
-        off += -off % 4
-        (count,) = struct.unpack_from('<I', body, off)
-        off += 4
-        for _ in range(count):  # names
+
+def read_state_cdr(data: bytes, joint: str) -> tuple[int, float, float, float]:
+    """``read_state`` from the serialized message (``raw=True`` subscription)."""
+    stamp, names, pos, vel, eff = _cdr(JOINT_STATES.name, _joint_state_cdr, data)
+    i = _index(names, joint, JOINT_STATES.name)
+    n = len(names)
+    if len(pos) != n or len(vel) != n or len(eff) != n:
+        e = (f'{JOINT_STATES.name}: {n} names but {len(pos)} positions, '
+             f'{len(vel)} velocities, {len(eff)} efforts')
+        raise ContractError(e)
+    vals = (pos[i], vel[i], eff[i])
+    _finite(vals, JOINT_STATES.name)
+    return (stamp, *vals)
+
+
+def read_command_cdr(data: bytes, joint: str,
+                     topic: Topic = VALVE_COMMAND) -> tuple[int, float]:
+    """``read_command`` from the serialized message (``raw=True`` subscription)."""
+    stamp, names, _, _, eff = _cdr(topic.name, _joint_state_cdr, data)
+    i = _index(names, joint, topic.name)
+    if len(eff) != len(names):
+        e = f'{topic.name}: {len(names)} names but {len(eff)} efforts'
+        raise ContractError(e)
+    _finite((eff[i],), topic.name)
+    return (stamp, eff[i])
+
+
+def _trajectory_cdr(r: _Cdr) -> tuple[int, list[str], list[tuple]]:
+    stamp = r.time_ns()
+    r.skip_string()
+    names = r.strings()
+    points = []
+    body, u32, unpack, d1 = r.body, _U32.unpack_from, _struct.unpack_from, _D1.unpack_from
+    n_points = r.u32()
+    off = r.off
+    for _ in range(n_points):  # the hot loop, inlined: 4 sequences of doubles + a Duration
+        seqs = []
+        for _k in range(4):
             off += -off % 4
-            (n,) = struct.unpack_from('<I', body, off)
-            off += 4 + n
+            (n,) = u32(body, off)
+            off += 4
+            if n == 1:
+                off += -off % 8
+                seqs.append(d1(body, off))
+                off += 8
+            elif n:
+                off += -off % 8
+                seqs.append(unpack(f'<{n}d', body, off))
+                off += 8 * n
+            else:
+                seqs.append(())
         off += -off % 4
-        (count,) = struct.unpack_from('<I', body, off)
-        off += 4
-        off += -off % 8
-        values = struct.unpack_from(f'<{count}d', body, off)
-    except struct.error as exc:
-        msg = f'truncated JointState CDR: {exc}'
-        raise ContractError(msg) from None
-    return (sec * 1_000_000_000 + nsec, values)
+        sec, nsec = _TIME.unpack_from(body, off)
+        off += 8
+        points.append((sec * 1_000_000_000 + nsec, *seqs))
+    r.off = off
+    return stamp, names, points
+
+
+def read_reference_cdr(data: bytes,
+                       joint: str) -> list[tuple[int, tuple[float, float, float, float]]]:
+    """``read_reference`` from the serialized message (``raw=True`` subscription): a
+    20-point preview costs ~40 us this way against ~150 us to build the Python message and
+    read it."""
+    base, names, points = _cdr(REFERENCE.name, _trajectory_cdr, data)
+    j = _index(names, joint, REFERENCE.name)
+    n = len(names)
+    out = []
+    for off, p, v, a, e in points:
+        if not (len(p) == len(v) == len(a) == len(e) == n):
+            msg = f'{REFERENCE.name}: a point does not carry {n} position/velocity/accel/jerk'
+            raise ContractError(msg)
+        vals = (p[j], v[j], a[j], e[j])
+        _finite(vals, REFERENCE.name)
+        out.append((base + off, vals))
+    return out
 
 
 def markdown_table() -> str:

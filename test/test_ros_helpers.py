@@ -130,3 +130,35 @@ def test_signals_from_cdr_match_the_message():
         assert C.read_signals_cdr(data) == (1_234_567_890_123, tuple(values))
         with pytest.raises(C.ContractError):
             C.read_signals_cdr(data[:40])
+
+
+def test_cdr_readers_match_the_message_readers():
+    import random
+
+    from rclpy.serialization import serialize_message
+
+    from eha_msgs_py import contract as C
+
+    st = C.make_state(123_456_789_012, 'eha_joint', 0.01, -0.2, 55.5)
+    st.header.frame_id = 'base'
+    assert C.read_state_cdr(serialize_message(st), 'eha_joint') == C.read_state(st, 'eha_joint')
+    cmd = C.make_command(5_000_000, 'eha_joint', 0.0123)
+    assert C.read_command_cdr(serialize_message(cmd), 'eha_joint') == C.read_command(
+        cmd, 'eha_joint')
+    rng = random.Random(1)
+    ref = C.make_reference(10**12 + 7, DT, 'eha_joint',
+                           [tuple(rng.uniform(-1, 1) for _ in range(4)) for _ in range(20)])
+    assert C.read_reference_cdr(serialize_message(ref), 'eha_joint') == C.read_reference(
+        ref, 'eha_joint')
+    ref.joint_names = ['other', 'eha_joint']  # two joints: the right column is picked
+    for pt in ref.points:
+        pt.positions, pt.velocities = [9.0, pt.positions[0]], [9.0, pt.velocities[0]]
+        pt.accelerations, pt.effort = [9.0, pt.accelerations[0]], [9.0, pt.effort[0]]
+    assert C.read_reference_cdr(serialize_message(ref), 'eha_joint') == C.read_reference(
+        ref, 'eha_joint')
+    for bad in (C.make_state(1, 'other', 0.0, 0.0, 0.0),
+                C.make_state(1, 'eha_joint', math.nan, 0.0, 0.0)):
+        with pytest.raises(C.ContractError):
+            C.read_state_cdr(serialize_message(bad), 'eha_joint')
+    with pytest.raises(C.ContractError):
+        C.read_reference_cdr(serialize_message(ref)[:100], 'eha_joint')
