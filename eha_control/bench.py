@@ -45,7 +45,10 @@ from typing import Any
 __all__ = ['main', 'measure_pure', 'merge_runs']
 
 _PROBE_MODULE = 'eha_control.bench'
-_EXECUTORS = ('single', 'events')
+#: single: rclpy's default SingleThreadedExecutor; events: the EventsExecutor as the nodes
+#: spin it (spin_once(timeout_sec=0.1) in a loop); events_future: the EventsExecutor looping
+#: on spin_until_future_complete(stop, timeout_sec=0.1) (stays in C++ between events)
+_EXECUTORS = ('single', 'events', 'events_future')
 
 
 # ---------------------------------------------------------------------------------------
@@ -300,14 +303,17 @@ def _probe_main(argv: list[str]) -> int:
 
         sub = node.create_subscription(JointState, 'bench_pong', on_pong, qos)
         node.create_timer(1.0 / opts.rate, tick)
-    ex: Any = EventsExecutor() if opts.executor == 'events' else SingleThreadedExecutor()
+    ex: Any = SingleThreadedExecutor() if opts.executor == 'single' else EventsExecutor()
     ex.add_node(node)
     gc.collect()
     gc.freeze()
     deadline = time.monotonic() + opts.duration + 30.0
     try:
         while not done.done() and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.1)  # the loop the nodes use (ros_params.run_node)
+            if opts.executor == 'events_future':
+                ex.spin_until_future_complete(done, timeout_sec=0.1)
+            else:
+                ex.spin_once(timeout_sec=0.1)  # the loop the nodes use (ros_params.run_node)
     finally:
         if opts.role == 'ping' and st.get('w1'):
             wall = (st['w1'] - st['w0']) * 1e-9
@@ -388,8 +394,12 @@ def measure_executors(duration: float) -> dict[str, Any]:
     out['cpu_ratio_single_over_events'] = _r(s / e, 2) if s and e else None
     rs, re_ = out['single'].get('rate_hz'), out['events'].get('rate_hz')
     out['rate_ratio_single_over_events'] = _r(rs / re_, 4) if rs and re_ else None
-    out['note'] = ('standalone probe: the nodes hard-wire the EventsExecutor '
-                   '(ros_params.run_node); both spin with spin_once(timeout_sec=0.1)')
+    f = out['events_future'].get('cpu_percent_total')
+    out['cpu_ratio_events_over_events_future'] = _r(e / f, 2) if e and f else None
+    out['note'] = ('standalone 1 kHz ping/pong probe (the nodes hard-wire the EventsExecutor '
+                   'in ros_params.run_node, no switch): single and events spin with '
+                   'spin_once(timeout_sec=0.1), events_future with '
+                   'spin_until_future_complete(stop, timeout_sec=0.1)')
     return out
 
 

@@ -298,11 +298,18 @@ class Controller:
         if self._discrete:
             phi, gam = zoh_model(cfg.model, self.dt)
             self.K = tuple(float(v) for v in place_discrete(phi, gam, discrete_poles(cfg)))
+            m = cfg.model
+            #: ``discrete_law``'s constants, for its copy in ``_discrete_law`` (the hot path)
+            self._dl = (m.m, m.A, m.k, m.b, m.d, m.alpha, m.beta, m.Ps, m.valve_gain,
+                        0.5 * self.dt, *self.K)
         self._predictor = ETDIntegrator(cfg.model, self.dt) if cfg.delay_comp > 0 else None
+        self._d = cfg.model.d
         self.flow = (FlowGainEstimator(cfg.model, self.dt, cfg.flow_adapt_rate,
                                        cfg.flow_adapt_filter, cfg.flow_adapt_leak, cfg.i_max)
                      if cfg.flow_adapt else None)
         self.out = LawOutput()
+        self._numerator = cfg.sign_mode == 'numerator'
+        self._law_fn = self._discrete_law if self._discrete else self._law
         self.reset()
 
     def reset(self) -> None:
@@ -340,34 +347,38 @@ class Controller:
         if self._predictor is None:
             return (x1, x2, x3)
         mL_hat = self.mL_hat
-        d = self.cfg.model.d
+        d = self._d
         theta = self.theta_hat  # flow of the model's current scaled by the estimated gain
-
-        def tau(_t: float, q1: float) -> float:
-            return mL_hat * math.sin(d * q1)
-
-        for i, u in enumerate(self.pending):
-            x1, x2, x3 = self._predictor.step(t + i * self.dt, x1, x2, x3, theta * u, tau)
+        # ETDIntegrator.step with tau_L(t, q1) = mL_hat sin(d q1) written in (same result)
+        step = self._predictor.step_sine_load
+        for u in self.pending:
+            x1, x2, x3 = step(x1, x2, x3, theta * u, mL_hat, d)
         return (x1, x2, x3)
 
     def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float:
         cfg = self.cfg
+        flow = self.flow
         if cfg.observer:
             self.mL_hat = self.observer.update(y1, y2, y3, self.dt)
-        if self.flow is not None:
-            self.theta_hat = self.flow.update(y2, y3)
-        x1, x2, x3 = self.predict(t, y1, y2, y3)
-        self.predicted = (x1, x2, x3)
-        if cfg.sign_mode == 'numerator':
+        if flow is not None:
+            self.theta_hat = flow.update(y2, y3)
+        pred = self._predictor
+        if pred is not None and len(self.pending) == 1:  # predict(), one command in flight
+            x1, x2, x3 = self.predicted = pred.step_sine_load(
+                y1, y2, y3, self.theta_hat * self.pending[0], self.mL_hat, self._d)
+        else:
+            x1, x2, x3 = self.predicted = self.predict(t, y1, y2, y3)
+        law_fn = self._law_fn
+        if self._numerator:
             sign_u = 1.0
-            law = self._law(x1, x2, x3, ref, sign_u)
+            law = law_fn(x1, x2, x3, ref, sign_u)
             if law.bracket < 0.0:
-                law = self._law(x1, x2, x3, ref, -1.0)
+                law = law_fn(x1, x2, x3, ref, -1.0)
         else:
             sign_u = -1.0 if self.u_prev < 0.0 else 1.0
-            law = self._law(x1, x2, x3, ref, sign_u)
+            law = law_fn(x1, x2, x3, ref, sign_u)
         u = law.u
-        if self.flow is not None:
+        if flow is not None:
             u /= self.theta_hat
             law.u = u
         if not math.isfinite(u):
@@ -376,19 +387,45 @@ class Controller:
         u = lim if u > lim else (-lim if u < -lim else u)
         self.u_prev = u
         if self._predictor is not None:
-            if self.flow is not None:
-                self.flow.hold(self.pending[0])
-            self.pending.append(u)
-            self.pending.popleft()
-        elif self.flow is not None:
-            self.flow.hold(u)
+            pending = self.pending
+            if flow is not None:
+                flow.hold(pending[0])
+            pending.append(u)
+            pending.popleft()
+        elif flow is not None:
+            flow.hold(u)
         return u
 
     def _law(self, x1: float, x2: float, x3: float, ref: RefSample, sign_u: float) -> LawOutput:
         p = self.cfg.model
         if self._discrete:
-            return discrete_law(p, self.K, self.dt, x1, x2, x3, ref, self.mL_hat, sign_u,
-                                self.out)
+            return self._discrete_law(x1, x2, x3, ref, sign_u)
         if self._use_sigma:
             return sigma_law(p, self._sigma, x1, x2, x3, ref, self.mL_hat, sign_u, self.out)
         return cascade_law(p, self.cfg.gains, x1, x2, x3, ref, self.mL_hat, sign_u, self.out)
+
+    def _discrete_law(self, x1: float, x2: float, x3: float, ref: RefSample, sign_u: float
+                      ) -> LawOutput:
+        """``discrete_law(model, K, dt, ...)`` operation for operation, with its constants
+        looked up once (``self._dl``); ``test_controller_fast.py`` checks they agree to the
+        bit, so a change to one and not the other fails."""
+        m, a_, k, b, d, alpha, beta, ps, vg, half_dt, g0, g1, g2 = self._dl
+        mL_hat = self.mL_hat
+        r0, r1, r2, r3 = ref
+        sin = math.sin
+        sd, cd = sin(d * r0), math.cos(d * r0)
+        tau_d = mL_hat * sd
+        tau_d1 = mL_hat * cd * d * r1
+        x3d = (m * r2 + b * r1 + k * r0 + tau_d) / a_
+        x3d_dot = (m * r3 + b * r2 + k * r1 + tau_d1) / a_
+        q_d = x3d_dot + alpha * r1 + beta * x3d
+        q_d_dot = alpha * r2 + beta * x3d_dot
+        e1, e2, e3 = x1 - r0, x2 - r1, x3 - x3d
+        bracket = q_d + half_dt * q_d_dot - (g0 * e1 + g1 * e2 + g2 * e3)
+        arg = ps - sign_u * x3
+        root = math.sqrt(arg) if arg > 0.0 else 0.0
+        out = self.out
+        out.u = bracket / (vg * root) if root > 0.0 else 0.0
+        out.bracket, out.e1, out.e2, out.e3, out.x3_star = bracket, e1, e2, e3, x3d
+        out.tau_hat = mL_hat * sin(d * x1)
+        return out

@@ -87,6 +87,8 @@ class FlowGainEstimator:
             raise ValueError(msg)
         self.p = model
         self.dt = dt
+        self._alpha, self._beta, self._ps = model.alpha, model.beta, model.Ps
+        self._valve_gain = model.valve_gain
         self.lam = min(1.0, rate * dt)  #: forgetting 1 - lambda_f per sample (when excited)
         self.sigma = min(1.0, leak * dt)
         self.decay = math.exp(-filt * dt)
@@ -120,18 +122,22 @@ class FlowGainEstimator:
     def update(self, y2: float, y3: float) -> float:
         """Take the measured x2, x3 at sample k; return theta_hat to use at k."""
         if self._primed:
-            p, dt = self.p, self.dt
-            x3a = 0.5 * (self.x3p + y3)
-            lhs = (y3 - self.x3p) + dt * (p.beta * x3a + p.alpha * 0.5 * (self.x2p + y2))
+            # the estimator's state and constants in locals (a 1 kHz hot path); the
+            # arithmetic is term for term the regression of the module docstring
+            dt, alpha, beta, ps = self.dt, self._alpha, self._beta, self._ps
+            x3p, scale, decay = self.x3p, self.scale, self.decay
+            theta, c, sigma = self.theta, self.c, self.sigma
+            x3a = 0.5 * (x3p + y3)
+            lhs = (y3 - x3p) + dt * (beta * x3a + alpha * 0.5 * (self.x2p + y2))
             u = self.u_hold
-            arg = p.Ps - (x3a if u >= 0.0 else -x3a)
-            q = dt * p.valve_gain * math.sqrt(arg) * u if arg > 0.0 else 0.0
-            self.Y = self.decay * self.Y + lhs
+            arg = ps - (x3a if u >= 0.0 else -x3a)
+            q = dt * self._valve_gain * math.sqrt(arg) * u if arg > 0.0 else 0.0
+            Y = self.Y = decay * self.Y + lhs
             phi_prev = self.Phi
-            self.Phi = self.decay * self.Phi + q
-            f1 = self.Phi / self.scale
-            f2 = (self.Phi - phi_prev) / self.scale * G_SCALE
-            y = self.Y / self.scale
+            Phi = self.Phi = decay * phi_prev + q
+            f1 = Phi / scale
+            f2 = (Phi - phi_prev) / scale * G_SCALE
+            y = Y / scale
             ex = f1 * f1 + f2 * f2
             wd = math.sqrt(ex / (ex + EXC_SQ))
             f1, f2, y = f1 * wd, f2 * wd, y * wd
@@ -139,17 +145,20 @@ class FlowGainEstimator:
             a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
             den = 1.0 + f1 * a1 + f2 * a2
             k1, k2 = a1 / den, a2 / den
-            e = y - self.theta * f1 - self.c * f2
+            e = y - theta * f1 - c * f2
             w_rest = PHI0_SQ / (ex + PHI0_SQ)  # 1 standing still, ~0 while moving
-            th = self.theta + k1 * e - self.sigma * (self.theta - 1.0) * w_rest
-            cc = self.c + k2 * e - self.sigma * self.c * w_rest
+            th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
+            cc = c + k2 * e - sigma * c * w_rest
             # covariance update; forgetting in proportion to excitation, decay at rest
-            g = (1.0 + self.lam * (1.0 - w_rest)) * (1.0 - self.sigma * w_rest)
-            self.P11 = min(P_MAX, (p11 - k1 * a1) * g)
-            self.P12 = (p12 - k1 * a2) * g
-            self.P22 = min(P_MAX, (p22 - k2 * a2) * g)
-            lim = 0.99 * math.sqrt(self.P11 * self.P22)
-            self.P12 = lim if self.P12 > lim else (-lim if self.P12 < -lim else self.P12)
+            g = (1.0 + self.lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
+            P11 = (p11 - k1 * a1) * g
+            P11 = P11 if P11 < P_MAX else P_MAX  # min(P_MAX, .), NaN -> P_MAX alike
+            P12 = (p12 - k1 * a2) * g
+            P22 = (p22 - k2 * a2) * g
+            P22 = P22 if P22 < P_MAX else P_MAX
+            lim = 0.99 * math.sqrt(P11 * P22)
+            self.P11, self.P22 = P11, P22
+            self.P12 = lim if P12 > lim else (-lim if P12 < -lim else P12)
             self.theta = THETA_MIN if th < THETA_MIN else (THETA_MAX if th > THETA_MAX else th)
             self.c = C_MAX if cc > C_MAX else (-C_MAX if cc < -C_MAX else cc)
         self.x2p, self.x3p = y2, y3

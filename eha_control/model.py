@@ -166,6 +166,10 @@ class ETDIntegrator:
         self._inv_m = 1.0 / p.m
         self._g = p.valve_gain
         self._ps = p.Ps
+        #: the same coefficients flat, for ``step_sine_load`` (one unpack, no nested indexing)
+        self._flat = (*self._e[0], *self._e[1], *self._e[2], *self._p1[0], *self._p1[1],
+                      *self._p1[2], *self._p2[0], *self._p2[1], *self._p2[2],
+                      self._inv_m, self._g, self._ps)
 
     def _n3(self, x3: float, u: float, s: float) -> float:
         arg = self._ps - s * x3
@@ -195,3 +199,23 @@ class ETDIntegrator:
             a2 + p2[1][0] * d2 + p2[1][1] * d3,
             a3 + p2[2][0] * d2 + p2[2][1] * d3,
         )
+
+    def step_sine_load(self, x1: float, x2: float, x3: float, u: float, mL: float, d: float
+                       ) -> tuple[float, float, float]:
+        """``step`` with the load tau_L = mL sin(d x1) written in (the controller's predictor):
+        the same operations in the same order, so the same result to the bit, without the
+        callback and the nested look-ups."""
+        (e00, e01, e02, e10, e11, e12, e20, e21, e22, p00, p01, p10, p11, p20, p21,
+         q00, q01, q10, q11, q20, q21, inv_m, g, ps) = self._flat
+        sin = math.sin
+        s = -1.0 if u < 0.0 else 1.0
+        n2 = -(mL * sin(d * x1)) * inv_m
+        arg = ps - s * x3
+        n3 = g * math.sqrt(arg) * u if arg > 0.0 else 0.0
+        a1 = e00 * x1 + e01 * x2 + e02 * x3 + p00 * n2 + p01 * n3
+        a2 = e10 * x1 + e11 * x2 + e12 * x3 + p10 * n2 + p11 * n3
+        a3 = e20 * x1 + e21 * x2 + e22 * x3 + p20 * n2 + p21 * n3
+        d2 = -(mL * sin(d * a1)) * inv_m - n2
+        arg = ps - s * a3
+        d3 = (g * math.sqrt(arg) * u if arg > 0.0 else 0.0) - n3
+        return (a1 + q00 * d2 + q01 * d3, a2 + q10 * d2 + q11 * d3, a3 + q20 * d2 + q21 * d3)

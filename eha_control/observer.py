@@ -46,6 +46,8 @@ class LoadObserver:
             raise ValueError(msg)
         self.model = model
         self.gains = gains
+        #: the constants of ``z_dot``, looked up once (both are frozen dataclasses)
+        self._zd = (model.k, model.b, model.A, model.d, model.m, gains.Ka, gains.mu)
         self.mL0 = mL0
         self.z = mL0
         self._primed = False
@@ -60,18 +62,19 @@ class LoadObserver:
 
     def z_dot(self, x1: float, x2: float, x3: float, mL_hat: float) -> float:
         """z' of eq. (18) at a measured state."""
-        p, ka, mu = self.model, self.gains.Ka, self.gains.mu
-        force = -p.k * x1 - p.b * x2 + p.A * x3 - mL_hat * math.sin(p.d * x1)
-        return ka * x2 ** (mu + 1) + mu * ka * x2 ** (mu - 1) * x1 / p.m * force
+        k, b, a_, d, m, ka, mu = self._zd
+        force = -k * x1 - b * x2 + a_ * x3 - mL_hat * math.sin(d * x1)
+        return ka * x2 ** (mu + 1) + mu * ka * x2 ** (mu - 1) * x1 / m * force
 
     def update(self, x1: float, x2: float, x3: float, dt: float) -> float:
         """Take one measured sample, return mL_hat at it, and integrate z over ``dt``.
 
         On the first sample z is set so that mL_hat starts at ``mL0`` whatever the state.
         """
+        ka, mu = self.gains.Ka, self.gains.mu
         if not self._primed:
-            self.z = self.mL0 + self.gains.Ka * x1 * x2**self.gains.mu
+            self.z = self.mL0 + ka * x1 * x2**mu
             self._primed = True
-        mL_hat = self.estimate(x1, x2)
+        mL_hat = self.z - ka * x1 * x2**mu  # estimate(x1, x2), written in
         self.z += dt * self.z_dot(x1, x2, x3, mL_hat)
         return mL_hat
