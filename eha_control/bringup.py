@@ -178,6 +178,8 @@ class Monitor:
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = False
+        self.errors = 0
+        self.first_error: str | None = None
         self.thread = threading.Thread(target=self._spin, name='eha-run-monitor', daemon=True)
         self.thread.start()
 
@@ -200,7 +202,12 @@ class Monitor:
 
     def _spin(self) -> None:
         while not self._stop and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.05)
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception as exc:  # noqa: BLE001 - keep monitoring; reported at the end
+                self.errors += 1
+                if self.first_error is None:
+                    self.first_error = repr(exc)
 
     def _join(self, stamp: int, x1: float, mL: float, x1d: float, u: float, mL_hat: float
               ) -> None:
@@ -451,6 +458,11 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                 end = now + 2.0
                 while time.monotonic() < end and not monitor.caught_up(n_expected):
                     time.sleep(0.05)
+                if not monitor.caught_up(n_expected):
+                    with monitor.lock:
+                        seen, joined = monitor.truth_count, len(monitor.rows)
+                    print(f'eha run: the monitor has {joined} joined samples of {seen} seen '
+                          f'({n_expected} published): metrics cover those only', file=err)
                 time.sleep(0.2)
                 status = 'complete'
                 break
@@ -504,6 +516,11 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         print(f'eha run: {n} exited with code {codes[n]}; its log ends with:\n'
               f'{_tail(log_dir / f"{n}.log")}', file=err)
     result = _metrics(monitor, values, opts.duration, rate, summary_file)
+    # the run's identity, as `eha sim --json` prints it (rate_hz above is the measured one)
+    sim_v, ctrl_v = values['eha_sim'], values['eha_controller']
+    result.update({'params': str(params_file), 'case': sim_v['load_case'], 'delay': 1,
+                   'noise': sim_v['noise'], 'observer': ctrl_v['observer'],
+                   'seed': sim_v['seed'], 'wall_s': wall})
     result['mode'] = opts.mode
     result['status'] = status
     # CPU of each node process while samples flowed (from /proc), % of one core
@@ -551,13 +568,19 @@ def _metrics(monitor: Monitor, values: dict[str, dict[str, Any]], duration: floa
             i_max=min(values['eha_controller']['i_max'], values['eha_sim']['i_max']),
             position_limit=values['eha_sim']['position_range'] / 2.0,
             diverged=diverged, duration=duration)
-        out['monitor_missing'] = int(a['k'][-1] + 1 - len(a['k']))
     else:
         out = {'samples': 0, 'stable': False}
     try:
         summary = json.loads(summary_file.read_text(encoding='utf-8'))
     except (OSError, ValueError):
         summary = {}
+    # samples the sim published that the metrics do not cover (start, gaps and end)
+    published = summary.get('samples')
+    n_pub = published if isinstance(published, int) else (int(a['k'][-1]) + 1 if a else 0)
+    out['monitor_missing'] = max(0, n_pub - (len(a['k']) if a else 0))
+    out['monitor_errors'] = monitor.errors
+    if monitor.first_error:
+        out['monitor_first_error'] = monitor.first_error
     for key in ('rate_hz', 'lost_commands', 'rtt_p50_s', 'rtt_p99_s', 'rtt_max_s',
                 'missed_samples', 'late_commands'):
         out[key] = summary.get(key)
