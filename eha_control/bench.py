@@ -415,11 +415,13 @@ def _period_monitor_class() -> Any:
         recv_ns: list[int]
 
         def _on_truth(self, msg: Any) -> None:
+            # whatever form the message takes (raw CDR or a message): a new sample is one
+            # that bumps the monitor's distinct-sample count
             now = time.monotonic_ns()
-            stamp = self.C.time_to_ns(msg.header.stamp)
-            if self.truth_last is None or stamp > self.truth_last:
-                self.recv_ns.append(now)
+            n = getattr(self, 'truth_count', 0)
             super()._on_truth(msg)
+            if getattr(self, 'truth_count', n + 1) > n:
+                self.recv_ns.append(now)
 
     return PeriodMonitor
 
