@@ -50,6 +50,7 @@ class ProcessSpec:
     module: str  #: ``python -m`` fallback
     ros_args: list[str] = field(default_factory=list)  #: after ``--params-file FILE``
     subscribes_ground_truth: bool = False  #: the sim waits for it before sample 0
+    ros: bool = True  #: False: not a ROS node (the emulator): ``--params FILE`` + ros_args
 
     def command(self, params_file: Path) -> list[str]:
         """The console script installed with this interpreter (else the one on PATH), else
@@ -58,6 +59,8 @@ class ProcessSpec:
         exe = str(here) if here.is_file() and os.access(here, os.X_OK) else shutil.which(
             self.executable)
         head = [exe] if exe else [sys.executable, '-m', self.module]
+        if not self.ros:
+            return [*head, '--params', str(params_file), *self.ros_args]
         return [*head, '--ros-args', '--params-file', str(params_file), *self.ros_args]
 
 
@@ -76,10 +79,18 @@ def ros_arg(node: str, name: str, value: Any) -> list[str]:
 
 def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, duration: float,
                   summary_file: Path, monitors: int = 1, record: Path | None = None,
-                  params_file: Path | None = None) -> list[ProcessSpec]:
-    """The node processes; ``overrides`` are the values given on the command line."""
+                  params_file: Path | None = None, plant: str = 'sim',
+                  device_port: int = 47800) -> list[ProcessSpec]:
+    """The node processes; ``overrides`` are the values given on the command line.
+
+    ``plant='emulator'``: the plant side is the UDP driver node (named ``eha_sim``, so the
+    file's ``eha_sim`` section and ``--set eha_sim.*`` reach it) talking to ``eha_emulator``
+    on ``device_port`` (the emulator runs the plant model of the same section)."""
+    plant_spec = (ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node') if plant == 'sim'
+                  else ProcessSpec('eha_sim', 'eha_driver_node', 'eha_sim.driver_node',
+                                   ['-r', '__node:=eha_sim']))
     specs = [
-        ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node'),
+        plant_spec,
         ProcessSpec('eha_controller', 'eha_controller_node', 'eha_control.controller_node'),
         ProcessSpec('eha_reference', 'eha_reference_node', 'eha_control.reference_node'),
     ]
@@ -103,7 +114,23 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     sim.ros_args += ros_arg('eha_sim', 'duration', float(duration))
     sim.ros_args += ros_arg('eha_sim', 'summary_file', str(summary_file))
     sim.ros_args += ros_arg('eha_sim', 'wait_for_subscribers', watchers)
+    if plant == 'emulator':  # --- the device emulator (issue 5): not a ROS node, first
+        sim.ros_args += ros_arg('eha_sim', 'device_port', device_port)
+        emu = ['--port', str(device_port)]
+        for name, value in sorted(overrides.get('eha_sim', {}).items()):
+            text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
+            emu += ['--set', f'eha_sim.{name}={text}']
+        specs.insert(0, ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.emulator', emu,
+                                    ros=False))
     return specs
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return int(s.getsockname()[1])
 
 
 def _bound_udp_ports() -> set[int]:
@@ -295,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                     help='override a parameter (repeatable), e.g. eha_controller.K1=100.0')
     ap.add_argument('--json', action='store_true', help='print the metrics as JSON on stdout')
+    ap.add_argument('--plant', choices=('sim', 'emulator'), default='sim',
+                    help='the plant side: sim (eha_sim node) or emulator (the UDP driver node '
+                    'eha_driver_node against eha_emulator on 127.0.0.1, realtime only)')
     ap.add_argument('--timeout', type=float, metavar='S', help='give up after S wall seconds '
                     '(default: realtime duration + 60, lockstep 30 + 10 x duration)')
     ap.add_argument('--log-dir', metavar='DIR', help='keep node logs here (default: a '
@@ -378,6 +408,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         print('eha run: eha_sim.rate_hz and eha_controller.rate_hz differ', file=err)
         return 2
     lockstep = opts.mode == 'lockstep'
+    if lockstep and opts.plant != 'sim':
+        print(f'eha run: --plant {opts.plant} runs in real time only (--mode realtime)',
+              file=err)
+        return 2
     # --- eha_recorder (issue 4): where the bag goes (None with --no-record)
     from eha_control import recording
 
@@ -397,10 +431,11 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     summary_file = log_dir / 'sim_summary.json'
     summary_file.unlink(missing_ok=True)
     specs = process_specs(overrides, lockstep=lockstep, duration=opts.duration,
-                          summary_file=summary_file, record=bag, params_file=params_file)
+                          summary_file=summary_file, record=bag, params_file=params_file,
+                          plant=opts.plant, device_port=_free_udp_port())
     timeout = opts.timeout or (opts.duration + 60.0 if not lockstep
                                else 30.0 + 10.0 * opts.duration)
-    print(f'eha run: {opts.mode}, {opts.duration:g} s, params {params_file}, '
+    print(f'eha run: {opts.mode}, plant {opts.plant}, {opts.duration:g} s, params {params_file}, '
           f'ROS_DOMAIN_ID={domain}, logs {log_dir}', file=err)
     if bag is not None:  # --- eha_recorder (issue 4)
         print(f'eha run: recording to {bag}', file=err)

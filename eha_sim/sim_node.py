@@ -254,7 +254,8 @@ class PlantNode(Node):
             self.driver.safe()
         except Exception:  # noqa: BLE001 - safe() must not raise; if it does, carry on
             pass
-        if new or self.throttle('fault'):
+        again = self.throttle('fault')
+        if new or again:
             self.get_logger().error(
                 f'driver fault ({where}): {exc} -> safe state (0 A); retrying')
         if new:
@@ -296,6 +297,16 @@ class PlantNode(Node):
 
     # -- start-up -----------------------------------------------------------------------
     def _check_start(self) -> None:
+        if not self.driver_open:  # reach the device first; retried here until it answers
+            try:
+                self.driver.open()
+            except DriverError as exc:
+                self._fault('open', exc)
+                return
+            self.driver_open = True
+            if self.safety.fault_text is not None:
+                self.safety.fault_text = None
+                self.get_logger().info(f'{self.describe()}: device answers now')
         need = self.extra['wait_for_subscribers']
         ready = (self.pub_state.get_subscription_count() >= 1
                  and self.pub_truth.get_subscription_count() >= need)

@@ -17,6 +17,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from eha_msgs_py import contract as C
 from ros_util import REPO, STABLE_SETS, params_with, write_params  # noqa: F401
 
 DOMAINS = range(50, 70)
@@ -205,3 +206,22 @@ def diag_values(msgs: list[Any], name_prefix: str) -> dict[str, str]:
                 out['_message'] = st.message
                 return out
     return {}
+
+
+class Responder:
+    """In-test controller: answers every joint_states sample with ``self.u`` A (None: silent)."""
+
+    def __init__(self, lis: Listener, joint: str = 'eha_joint') -> None:
+        self.joint = joint
+        self.u = None
+        self.pub = lis.publisher(C.VALVE_COMMAND)
+        self.latest = 0
+        self.x = (0.0, 0.0)
+        lis.node.create_subscription(C.JOINT_STATES.type, C.JOINT_STATES.name, self.on_state,
+                                     C.JOINT_STATES.qos())
+
+    def on_state(self, msg):
+        self.latest = C.time_to_ns(msg.header.stamp)
+        self.x = (msg.position[0], msg.velocity[0])
+        if self.u is not None:
+            self.pub.publish(C.make_command(self.latest, self.joint, self.u))

@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from safety_util import STABLE_SETS, Listener, Proc, diag_values, params_with, write_params
+from safety_util import (STABLE_SETS, Listener, Proc, Responder, diag_values, params_with,
+                         write_params)
 
 pytest.importorskip('rclpy')
 
@@ -47,24 +48,6 @@ def fuzz_messages(latest_ns, dt_ns):
         ('off grid', _cmd(latest_ns + 1, [JOINT], [u])),
         ('zero stamp', _cmd(0, [JOINT], [u])),
     ]
-
-
-class Responder:
-    """Answers every joint_states sample with ``self.u`` (None: silent)."""
-
-    def __init__(self, lis):
-        self.u = None
-        self.pub = lis.publisher(C.VALVE_COMMAND)
-        self.latest = 0
-        self.x = (0.0, 0.0)
-        lis.node.create_subscription(C.JOINT_STATES.type, C.JOINT_STATES.name, self.on_state,
-                                     C.JOINT_STATES.qos())
-
-    def on_state(self, msg):
-        self.latest = C.time_to_ns(msg.header.stamp)
-        self.x = (msg.position[0], msg.velocity[0])
-        if self.u is not None:
-            self.pub.publish(C.make_command(self.latest, JOINT, self.u))
 
 
 def _applied_since(lis, t_ns):

@@ -1,0 +1,135 @@
+"""The swap: the UDP driver node (``eha_sim.driver_node``) against the device emulator
+(``eha_sim.emulator``, the plant model in real time on 127.0.0.1) in real processes.
+
+* ``eha run --plant emulator``: controller, reference and monitor unchanged, the loop tracks;
+* device faults: the emulator killed (SIGKILL) -> safe state (0 A), an error log line, an
+  ERROR on /diagnostics, no crash; the emulator restarted -> the node recovers by itself;
+  a device fault bit -> safe state; corrupted frames are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from safety_util import (REPO, STABLE_SETS, Listener, Proc, Responder, diag_values, env,
+                         free_udp_port, params_with, write_params)
+
+pytest.importorskip('rclpy')
+
+from eha_msgs_py import contract as C  # noqa: E402
+
+DURATION = 3.0
+
+
+def test_eha_run_plant_emulator_tracks(tmp_path):
+    values = params_with(STABLE_SETS + ('eha_sim.seed=3', 'eha_reference.profile=step'))
+    pf = write_params(tmp_path / 'p.yaml', values)
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
+                        '--plant', 'emulator', '--duration', str(DURATION), '--json',
+                        '--no-record'], env=env(54), cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout)
+    print(json.dumps({k: m[k] for k in ('rate_hz', 'lost_commands', 'missed_samples',
+                                         'rtt_p50_s', 'rtt_p99_s', 'rms_e1_m', 'cpu_percent')}))
+    assert m['status'] == 'complete' and 'eha_emulator' in m['exit_codes']
+    assert 900.0 < m['rate_hz'] < 1100.0
+    assert m['samples'] > 0.8 * DURATION * 1000
+    # a 10 mm step: standing still would be 9.5 mm RMS; one more sample of delay than the sim
+    # (two unsynchronised clocks) -- offline 1-3 samples give 0.5-1.5 mm
+    assert m['rms_e1_m'] is not None and m['rms_e1_m'] < 6e-3, m  # loose: shared CPU
+    assert 'plant emulator' in r.stderr
+
+
+def _emulator(tmp_path, pf, port, name, *extra):
+    return Proc(name, [sys.executable, '-m', 'eha_sim.emulator', '--params', str(pf),
+                       '--port', str(port), *extra], 55, tmp_path)
+
+
+def _level(lis):
+    d = diag_values(lis.msgs(C.DIAGNOSTICS.name), 'eha_driver')
+    return int(d.get('_level', -1)), d
+
+
+def _applied_since(lis, t_ns):
+    return [m.effort[0] for t, m in lis.get(C.APPLIED_CURRENT.name) if t >= t_ns]
+
+
+def _states_since(lis, t_ns):
+    return [m for t, m in lis.get(C.JOINT_STATES.name) if t >= t_ns]
+
+
+def _until(pred, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_driver_faults_safe_state_and_recovery(tmp_path):
+    values = params_with(STABLE_SETS + ('eha_sim.seed=4',))
+    pf = write_params(tmp_path / 'p.yaml', values)
+    port = free_udp_port()
+    procs = [_emulator(tmp_path, pf, port, 'emu1')]
+    drv = Proc.node('eha_driver', 'eha_sim.driver_node', pf, 55, tmp_path,
+                    '-p', f'device_port:={port}', '-p', 'fault_holdoff:=0.3',
+                    '-p', 'sensor_timeout:=0.05')  # (a loaded shared VM stalls the emulator)
+    procs.append(drv)
+    u = 0.0005
+    try:
+        with Listener(55, [C.APPLIED_CURRENT, C.DIAGNOSTICS, C.JOINT_STATES]) as lis:
+            r = Responder(lis)
+            r.u = u
+            assert _until(lambda: u in _applied_since(lis, 0), 30), drv.output()[-3000:]
+
+            # 1. the device dies: safe state, error line, ERROR diagnostic, node alive
+            procs[0].kill()
+            t_kill = time.time_ns()
+            assert _until(lambda: _level(lis)[0] == 2, 5), _level(lis)
+            time.sleep(0.3)
+            t1 = time.time_ns()
+            time.sleep(0.5)
+            assert drv.alive()
+            a = _applied_since(lis, t1)
+            assert a and set(a) == {0.0}, 'safe state: 0 A while the device is gone'
+            assert not _states_since(lis, t1), 'no joint_states without a valid reading'
+            zero_after = min(t for t, m in lis.get(C.APPLIED_CURRENT.name)
+                             if t > t_kill and m.effort[0] == 0.0)
+            lvl, d = _level(lis)
+            assert 'driver fault' in d['_message'] and f'127.0.0.1:{port}' in d['fault'], d
+
+            # 2. the device comes back (with corrupted frames in the stream): recovery
+            procs.append(_emulator(tmp_path, pf, port, 'emu2', '--corrupt-every', '7',
+                                   '--fault-after', '4.0'))
+            t2 = time.time_ns()
+            assert _until(lambda: u in _applied_since(lis, t2), 15), drv.output()[-3000:]
+            assert _states_since(lis, t2)
+            assert _until(lambda: 0 <= _level(lis)[0] < 2, 5), _level(lis)  # (WARN: lost cmds)
+            d = _level(lis)[1]
+            assert int(d['device_bad_frames']) > 0  # dropped and counted
+            assert int(d['driver_faults']) >= 1
+
+            # 3. the device raises a fault bit: safe state again
+            assert _until(lambda: 'valve amplifier fault' in _level(lis)[1].get('fault', ''),
+                          10), _level(lis)
+            assert _level(lis)[0] == 2
+            time.sleep(0.2)
+            t3 = time.time_ns()
+            time.sleep(0.3)
+            assert set(_applied_since(lis, t3)) == {0.0}
+            assert drv.alive()
+            r.u = None
+    finally:
+        codes = {p.name: p.stop() for p in procs}
+    out = drv.output()
+    assert codes['eha_driver'] == 0, out[-3000:]
+    assert 'Traceback' not in out
+    assert out.count('driver fault (read)') <= 20, 'fault logging is throttled'
+    print(json.dumps({'fault_to_zero_current_s': (zero_after - t_kill) * 1e-9}))
