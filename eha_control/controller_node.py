@@ -15,6 +15,15 @@ If no point at or before the needed time has arrived yet:
 
 A state re-published with the stamp of the last processed sample (the sim's start-up
 handshake) gets the same command again; the controller is not stepped twice.
+
+Input checks (issue 5): every message goes through the contract's readers (joint, lengths,
+finite values) and, in realtime, a stamp check against the node clock — a ``joint_states``
+sample older than ``state_timeout`` or more than ``max_future`` ahead, a ``reference`` more
+than 1 s away, is rejected, counted (``/diagnostics``: ``rejected_*``) and logged (throttled),
+never used.  No valid state for ``state_timeout`` (steady clock): the controller reports the
+state as lost (warning, WARN diagnostic) — it commands nothing without a fresh state, and the
+plant's watchdog holds the valve at its safe current.  When states come back it resumes
+cleanly: the command history of the delay compensation is reset to the 0 A the plant applied.
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ from __future__ import annotations
 import bisect
 import math
 import sys
+import time
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -31,13 +41,22 @@ from rclpy.node import Node
 
 from eha_control import params as P
 from eha_control.controller import Controller
-from eha_control.ros_params import (Throttle, declare_schema, diagnostic_array,
+from eha_control.ros_params import (Extra, Throttle, declare_extras, declare_schema,
+                                    diagnostic_array,
                                     guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 
 __all__ = ['ControllerNode', 'ReferenceBuffer', 'main']
 
 SECTION = 'eha_controller'
+EXTRAS = (
+    Extra('state_timeout', 0.02, 'realtime: a joint_states sample older than this is rejected '
+          'as stale, and no valid one for this long is a lost state (reported) [s]',
+          1.0e-3, 10.0),
+    Extra('max_future', 0.05, 'realtime: a joint_states stamp more than this ahead of the node '
+          'clock is rejected [s]', 0.0, 10.0),
+)
+_REF_WINDOW_NS = 1_000_000_000  #: realtime: a reference stamp further away is rejected
 RefSample = tuple[float, float, float, float]
 
 
@@ -104,8 +123,18 @@ class ReferenceBuffer:
 class ControllerNode(Node):
     def __init__(self, args: Sequence[str] | None = None, **kwargs: Any) -> None:
         super().__init__('eha_controller', **kwargs)
-        self.values = declare_schema(self, SECTION, args)
+        self.values = declare_schema(self, SECTION, args, EXTRAS)
         self.throttle = Throttle(1.0)
+        self.extra = declare_extras(self, EXTRAS, args)
+        self.state_timeout_ns = int(self.extra['state_timeout'] * 1e9)
+        self.max_future_ns = int(self.extra['max_future'] * 1e9)
+        self.rejected: dict[str, int] = {}
+        self.state_lost = False
+        self.state_losses = 0
+        self.saturated = 0
+        self._rx_ns: int | None = None  #: steady time of the last valid state
+        self._step_ns_max = 0
+        self._step_ns_sum = 0
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
         self.exit_code = 0
         self._build()
@@ -137,6 +166,8 @@ class ControllerNode(Node):
                                               C.DIAGNOSTICS.qos())
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._stale_timer = (None if self.lockstep else self.create_timer(
+            0.01, self._check_states, clock=Clock(clock_type=ClockType.STEADY_TIME)))
         self._cmd_msg = C.JointState()
         self._sig_msg = C.JointState()
         self._last_u = 0.0
@@ -160,12 +191,42 @@ class ControllerNode(Node):
         self._clock_msg = C.Clock()
 
     def _publish_diagnostics(self) -> None:
-        values = {'samples': self.processed, 'dropped_no_reference': self.dropped,
+        n = self.processed
+        values = {'samples': n, 'dropped_no_reference': self.dropped,
                   'step_failures': self.failures, 'waiting': len(self.pending),
-                  'last_stamp_ns': self.last_stamp}
+                  'last_stamp_ns': self.last_stamp, 'state_lost': self.state_lost,
+                  'state_losses': self.state_losses, 'saturated': self.saturated,
+                  'mL_hat_N': self.ctrl.mL_hat, 'u_A': self._cmd_msg.effort[0]
+                  if self._cmd_msg.effort else None,
+                  'step_time_mean_s': self._step_ns_sum / n * 1e-9 if n else None,
+                  'step_time_max_s': self._step_ns_max * 1e-9,
+                  'rejected_total': sum(self.rejected.values())}
+        values.update({f'rejected_{k}': v for k, v in sorted(self.rejected.items())})
+        message = ('joint_states lost: not commanding' if self.state_lost else
+                   'running' if self.processed else 'waiting for joint_states')
         self.pub_diag.publish(diagnostic_array(
-            self, 'running' if self.processed else 'waiting for joint_states', values,
-            ok=not (self.dropped or self.failures)))
+            self, message, values, ok=not (self.dropped or self.failures or self.state_lost)))
+
+    # -- input checks -------------------------------------------------------------------
+    def _reject(self, what: str, reason: str, exc: Exception) -> None:
+        key = f'{what}_{reason}'
+        self.rejected[key] = self.rejected.get(key, 0) + 1
+        if self.throttle(f'rej_{what}'):
+            self.get_logger().warning(
+                f'rejected {what} ({reason}; {self.rejected[key]} so far): {exc}')
+
+    def _check_states(self) -> None:
+        """Realtime, steady clock: no valid state for ``state_timeout`` -> report it lost."""
+        if self._rx_ns is None or self.state_lost:
+            return
+        gap = time.monotonic_ns() - self._rx_ns
+        if gap > self.state_timeout_ns:
+            self.state_lost = True
+            self.state_losses += 1
+            self.get_logger().warning(
+                f'no valid joint_states for {gap * 1e-6:.1f} ms (> state_timeout): not '
+                'commanding; the plant holds its safe current')
+            self._publish_diagnostics()
 
     def _build(self) -> None:
         cfg = P.controller_config(self.values)
@@ -195,9 +256,14 @@ class ControllerNode(Node):
     def _on_reference(self, data: bytes) -> None:
         try:
             samples = C.read_reference_cdr(data, self.joint)
+            if not self.lockstep and samples:
+                C.check_stamp(samples[0][0], self.get_clock().now().nanoseconds, 'reference',
+                              max_age_ns=_REF_WINDOW_NS, future_ns=_REF_WINDOW_NS)
         except C.ContractError as exc:
-            if self.throttle('t1'):
-                self.get_logger().warning(f'bad reference: {exc}')
+            self._reject('reference', 'stamp' if 'stamp' in str(exc) else 'malformed', exc)
+            return
+        except Exception as exc:  # noqa: BLE001 - a message the CDR reader cannot parse
+            self._reject('reference', 'malformed', exc)
             return
         self.refs.add(samples)
         if self.pending:
@@ -208,10 +274,29 @@ class ControllerNode(Node):
     def _on_state(self, data: bytes) -> None:
         try:
             stamp, y1, y2, force = C.read_state_cdr(data, self.joint)
+            if not self.lockstep:
+                C.check_stamp(stamp, self.get_clock().now().nanoseconds, 'joint_states',
+                              max_age_ns=self.state_timeout_ns, future_ns=self.max_future_ns)
         except C.ContractError as exc:
-            if self.throttle('t2'):
-                self.get_logger().warning(f'bad joint_states: {exc}')
+            text = str(exc)
+            reason = ('future' if 'future' in text else 'stale' if 'old' in text
+                      else 'malformed')
+            self._reject('joint_states', reason, exc)
             return
+        except Exception as exc:  # noqa: BLE001 - a message the CDR reader cannot parse
+            self._reject('joint_states', 'malformed', exc)
+            return
+        if not self.lockstep:
+            now = time.monotonic_ns()
+            if self.state_lost:
+                self.state_lost = False
+                ctrl = self.ctrl
+                ctrl.pending = deque([0.0] * len(ctrl.pending))  # the plant applied 0 A
+                ctrl.u_prev = 0.0
+                self.get_logger().info(
+                    f'joint_states resumed after {(now - (self._rx_ns or now)) * 1e-6:.1f} '
+                    'ms: commanding again (command history reset to 0 A)')
+            self._rx_ns = now
         last = self.pending[-1][0] if self.pending else self.last_stamp
         if last is not None and stamp <= last:
             if stamp == self.last_stamp and not self.pending:
@@ -257,14 +342,23 @@ class ControllerNode(Node):
         k, rem = divmod(stamp - (self.origin_ns or 0), self.dt_ns)
         t = k * self.ctrl.dt if rem == 0 else (stamp - (self.origin_ns or 0)) * 1e-9
         y3 = C.pressure_from_force(self.area, force)
+        t0 = time.monotonic_ns()
         try:
             u = self.ctrl.step(t, y1, y2, y3, ref)
+            if not math.isfinite(u):
+                raise ArithmeticError(f'non-finite current {u!r}')
         except (ArithmeticError, ValueError) as exc:  # a diverged state (inf, nan)
             u = 0.0
             self.failures += 1
             if self.throttle('t5'):
                 self.get_logger().error(f'controller step failed at {stamp * 1e-9:.4f} s '
                                         f'({exc!r}): sending 0 A')
+        dt = time.monotonic_ns() - t0
+        self._step_ns_sum += dt
+        if dt > self._step_ns_max:
+            self._step_ns_max = dt
+        if abs(u) >= self.ctrl.cfg.i_max:
+            self.saturated += 1
         C.make_command(stamp, self.joint, u, self._cmd_msg)
         self.pub_cmd.publish(self._cmd_msg)
         self.last_stamp = stamp
