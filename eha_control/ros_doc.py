@@ -9,6 +9,7 @@ Pure: imports the message modules (for the contract) but not rclpy.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from eha_control import params as P
 from eha_msgs_py import contract as C
@@ -155,5 +156,18 @@ def render() -> str:
     return '\n'.join(out)
 
 
+def update_readme(path: Path) -> None:
+    """Replace the README's block between the ros_api markers with the generated section."""
+    begin, end = '<!-- ros_api:begin -->\n', '<!-- ros_api:end -->'
+    text = path.read_text(encoding='utf-8')
+    head, rest = text.split(begin, 1)
+    tail = rest.split(end, 1)[1]
+    body = render().split('\n', 1)[1].strip()
+    path.write_text(f'{head}{begin}{body}\n{end}{tail}', encoding='utf-8')
+
+
 if __name__ == '__main__':  # pragma: no cover
-    sys.stdout.write(render())
+    if sys.argv[1:] == ['--readme']:
+        update_readme(Path(__file__).resolve().parent.parent / 'README.md')
+    else:
+        sys.stdout.write(render())
