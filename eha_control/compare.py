@@ -87,7 +87,7 @@ def pid_tuning(model: EHAParams, rate_hz: float) -> tuple[float, float]:
     poles sit a decade and a half below it (w = wh / 20).  Otherwise a sampled loop cannot
     damp it: the pair keeps its open-loop damping beta / (2 wh) (as config/eha.yaml's
     ``keep_mode``) and the position poles are w = 2 pi rate / 200.  Both constants came from a
-    grid of w and zeta at 1 kHz (delay 1) and 50 kHz; see docs/compare.md.
+    grid of w and zeta at 1 kHz (delay 1) and 50 kHz; see the README, "Beyond the paper".
     """
     wh = model.hydraulic_frequency
     dt = 1.0 / rate_hz
