@@ -162,12 +162,13 @@ def measure_pure(repeats: int = 5) -> dict[str, Any]:
     values = P.load_params(P.config_path('eha.yaml'))
     duration = 2.0
     # offline closed loop, as `eha sim` runs it (2 s at 1 kHz, one sample of delay)
-    walls = []
+    walls, cpus = [], []
     res = None
     for _ in range(max(3, repeats)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         res = simulate(values, duration, delay=1)
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.thread_time() - c0)
     assert res is not None
     wall = statistics.median(walls)
     n = len(res.t)
@@ -208,6 +209,9 @@ def measure_pure(repeats: int = 5) -> dict[str, Any]:
         'controller_step_us': _r(statistics.median(ctrl_us)),
         'sim_step_us': _r(statistics.median(sim_us)),
         'offline_realtime_factor': _r(duration / wall, 2),
+        # the same over this thread's CPU time: what the code costs, less what the other
+        # processes on a shared machine take from it
+        'offline_realtime_factor_cpu': _r(duration / statistics.median(cpus), 2),
         'offline_wall_s': _r(wall, 4),
         'offline_samples': n,
     }
