@@ -232,7 +232,8 @@ def check_stamp(stamp_ns: int, now_ns: int, what: str, *, max_age_ns: int,
     """``stamp_ns`` if it is neither more than ``future_ns`` ahead of ``now_ns`` nor more than
     ``max_age_ns`` behind it, else ``ContractError`` (a stamp from the future or far past)."""
     if stamp_ns > now_ns + future_ns:
-        msg = f'{what}: stamp {stamp_ns * 1e-9:.6f} s is {(stamp_ns - now_ns) * 1e-6:.3f} ms in the future'
+        msg = (f'{what}: stamp {stamp_ns * 1e-9:.6f} s is {(stamp_ns - now_ns) * 1e-6:.3f} ms '
+               'in the future')
         raise ContractError(msg)
     if stamp_ns < now_ns - max_age_ns:
         msg = f'{what}: stamp {stamp_ns * 1e-9:.6f} s is {(now_ns - stamp_ns) * 1e-6:.3f} ms old'

@@ -425,10 +425,10 @@ class PlantNode(Node):
         due = (now - self.epoch_ns) // self.dt_ns
         if due <= self.k:
             return
-        late = now - self.epoch_ns - due * self.dt_ns
+        late = now - self.epoch_ns - (self.k + 1) * self.dt_ns  #: behind sample k + 1's time
         if late > self.max_lateness_ns:
             self.max_lateness_ns = late
-        if late > self.dt_ns // 2 or due > self.k + 1:
+        if late > self.dt_ns // 2:  # (late by whole periods also skips samples: missed)
             self.deadline_misses += 1
         while due > self.k + 1:  # late by whole periods: sample k + 1 is never published
             self.k += 1
