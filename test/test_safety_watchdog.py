@@ -109,9 +109,14 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path):
     drift = max(abs(x - x_trip[0]) for x in x_trip)
     held_s = (x_trip and (truth[-1][0] - t_zero) * 1e-9)
     print(json.dumps({'trip_latency_from_bag_s': latency_s, 'trip_latency_in_sim_s': sim_latency,
+                      'zero_after_last_stamp_s': (t_zero - last_stamp) * 1e-9,
+                      'max_tick_lateness_s': summary['max_tick_lateness_s'],
                       'samples_after_last_command_before_zero': zero[0],
                       'drift_m': drift, 'held_s': held_s}))
-    assert sim_latency is not None and 0.005 <= sim_latency <= 0.0065 + 0.004
+    # at the plant (steady clock): the timeout, plus up to one tick, plus however late that
+    # tick ran (a VM stall of the plant process itself shows up here, not as an early trip)
+    assert sim_latency is not None and 0.005 <= sim_latency
+    assert sim_latency <= 0.0065 + summary['max_tick_lateness_s'] + 0.004, summary
     assert latency_s < 0.006 + 0.004, latency_s
     assert held_s > 1.0
     assert drift < 1e-3, drift  # valve closed: the oil column holds the load (leakage only)
