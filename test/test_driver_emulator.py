@@ -133,3 +133,71 @@ def test_driver_faults_safe_state_and_recovery(tmp_path):
     assert 'Traceback' not in out
     assert out.count('driver fault (read)') <= 20, 'fault logging is throttled'
     print(json.dumps({'fault_to_zero_current_s': (zero_after - t_kill) * 1e-9}))
+
+
+def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path):
+    values = params_with(STABLE_SETS + ('eha_sim.seed=6',))
+    pf = write_params(tmp_path / 'p.yaml', values)
+    proc = subprocess.Popen([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
+                             '--plant', 'emulator', '--duration', '3', '--json', '--no-record',
+                             '--log-dir', str(tmp_path / 'logs')],
+                            env=env(60), cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    from safety_util import children
+
+    try:
+        seen = ''
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60 and 'RMS e1 ' not in seen.replace('RMS e1 -', ''):
+            line = proc.stderr.readline()
+            if not line:
+                break
+            seen += line
+        emu = [pid for pid, c in children(proc.pid).items()
+               if any(w.endswith(('eha_emulator', 'eha_sim.emulator')) for w in c.split()[:3])]
+        assert len(emu) == 1, (children(proc.pid), seen)
+        import os
+        import signal
+
+        os.kill(emu[0], signal.SIGKILL)
+        t_kill = time.monotonic()
+        out, err = proc.communicate(timeout=120)
+        took = time.monotonic() - t_kill
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    err = seen + err
+    assert proc.returncode == 1, err[-3000:]
+    assert 'eha_emulator died' in err
+    m = json.loads(out)
+    assert m['died'] == ['eha_emulator'], m
+    assert m['exit_codes']['eha_sim'] == 0 and m['exit_codes']['eha_controller'] == 0
+    assert took < 10.0  # the run ended at its planned end, not at a timeout
+    log = (tmp_path / 'logs' / 'eha_sim.log').read_text()
+    assert 'driver fault' in log and 'Traceback' not in log
+
+
+def test_eha_run_emulator_is_realtime_only(capsys):
+    from eha_control.bringup import main
+
+    assert main(['--plant', 'emulator', '--mode', 'lockstep', '--no-record']) == 2
+    assert 'real time only' in capsys.readouterr().err
+
+
+def test_process_specs_for_the_emulator(tmp_path):
+    from eha_control.bringup import process_specs
+
+    specs = process_specs({'eha_sim': {'seed': 3, 'noise': False}}, lockstep=False,
+                          duration=2.0, summary_file=tmp_path / 's.json', plant='emulator',
+                          device_port=47123)
+    assert [s.name for s in specs] == ['eha_emulator', 'eha_sim', 'eha_controller',
+                                       'eha_reference']
+    emu = specs[0].command(tmp_path / 'p.yaml')
+    assert '--ros-args' not in emu and emu[-6:] == ['--port', '47123', '--set',
+                                                     'eha_sim.noise=false', '--set',
+                                                     'eha_sim.seed=3'][-6:]
+    drv = specs[1].command(tmp_path / 'p.yaml')
+    assert ('eha_driver_node' in drv[0] or 'eha_sim.driver_node' in drv) and \
+        '__node:=eha_sim' in drv
+    assert 'eha_sim:device_port:=47123' in drv and 'eha_sim:duration:=2.0' in drv
