@@ -158,3 +158,29 @@ def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
     report.update({k: summary[k] for k in ('saturated', 'velocity_limited', 'position_limited',
                                            'estop_samples', 'watchdog_trips')})
     print(json.dumps(report))
+
+
+@pytest.mark.parametrize('rule,needle', [
+    (('-p', 'position_min:=0.01', '-p', 'position_max:=0.0'), 'position_min'),
+    (('-p', 'safe_current:=0.2'), 'safe_current'),
+    (('-p', 'command_timeout:=0.0'), 'command_timeout'),
+], ids=['limits-crossed', 'safe-current-above-i_max', 'timeout-out-of-range'])
+def test_bad_safety_parameters_fail_at_start_up(tmp_path, rule, needle):
+    pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
+    p = Proc.node('eha_sim', 'eha_sim.sim_node', pf, 53, tmp_path, *rule)
+    try:
+        code = p.proc.wait(30)
+    finally:
+        p.stop()
+    assert code == 2, p.output()[-2000:]
+    assert needle in p.output() and 'Traceback' not in p.output()
+
+
+def test_driver_node_refuses_lockstep(tmp_path):
+    pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
+    p = Proc.node('eha_driver', 'eha_sim.driver_node', pf, 53, tmp_path, lockstep=True)
+    try:
+        code = p.proc.wait(30)
+    finally:
+        p.stop()
+    assert code == 2 and 'real time only' in p.output(), p.output()[-2000:]
