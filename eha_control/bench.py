@@ -577,12 +577,13 @@ def build_parser() -> argparse.ArgumentParser:
                     'same simulated time, the executor probe min(S, 2)')
     ap.add_argument('--runs', type=int, default=1, metavar='N',
                     help='repeat every phase N times and report medians (default 1)')
-    ap.add_argument('--json', action='store_true', help='JSON only on stdout (the default '
-                    'also prints JSON, indented)')
+    ap.add_argument('--json', action='store_true', help='the JSON object on one line '
+                    '(without it: the same object, indented)')
     ap.add_argument('--no-ros', action='store_true', help='only the pure (in-process) figures')
     ap.add_argument('--skip', action='append', default=[], metavar='PHASE',
                     choices=('pure', 'executors', 'realtime', 'realtime_recorder', 'lockstep'),
-                    help='leave a phase out (repeatable)')
+                    help='leave a phase out (repeatable): pure, executors, realtime, '
+                    'realtime_recorder, lockstep')
     return ap
 
 
