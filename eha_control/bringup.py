@@ -116,6 +116,9 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     sim.ros_args += ros_arg('eha_sim', 'wait_for_subscribers', watchers)
     if plant == 'emulator':  # --- the device emulator (issue 5): not a ROS node, first
         sim.ros_args += ros_arg('eha_sim', 'device_port', device_port)
+        # the emulator is a Python process on a shared machine, not real-time firmware:
+        # allow it stalls of up to 50 ms before its silence counts as a device fault
+        sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
         emu = ['--port', str(device_port)]
         for name, value in sorted(overrides.get('eha_sim', {}).items()):
             text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]

@@ -560,7 +560,7 @@ class PlantNode(Node):
             'done': self.done,
             'deadline_misses': self.deadline_misses,
             'max_tick_lateness_s': self.max_lateness_ns * 1e-9,
-            'fault_samples': self.fault_samples,
+            'unpublished_samples': self.fault_samples,  # failed reads
             'applied_current': self.applied,
             **self.safety.status(),
         }

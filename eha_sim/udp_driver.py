@@ -32,7 +32,7 @@ class UdpDriver:
     supports_lockstep = False
 
     def __init__(self, host: str = '127.0.0.1', port: int = 47800, *, rate_hz: float = 1000.0,
-                 sensor_timeout_s: float = 0.01, connect_timeout_s: float = 0.5) -> None:
+                 sensor_timeout_s: float = 0.02, connect_timeout_s: float = 0.5) -> None:
         self.addr = (host, port)
         self.sensor_timeout_ns = int(sensor_timeout_s * 1e9)
         self.connect_timeout_s = connect_timeout_s
