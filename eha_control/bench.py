@@ -356,7 +356,8 @@ def measure_executor(kind: str, duration: float) -> dict[str, Any]:
     cmd = [sys.executable, '-m', _PROBE_MODULE, '--probe']
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        pong = subprocess.Popen([*cmd, 'pong', '--executor', kind], env=env,
+        pong = subprocess.Popen([*cmd, 'pong', '--executor', kind, '--duration', str(duration)],
+                                env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
         procs.append(pong)
