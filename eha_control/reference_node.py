@@ -118,7 +118,17 @@ class ReferenceNode(Node):
     def _on_first(self, msg: Any) -> None:
         if self.epoch_ns is not None:
             return
-        self.epoch_ns = C.time_to_ns(msg.header.stamp)
+        try:  # the profile's t = 0: only from a valid, current sample
+            stamp = C.read_state(msg, self.values['joint_name'])[0]
+            C.check_stamp(stamp, self.get_clock().now().nanoseconds, C.JOINT_STATES.name,
+                          max_age_ns=1_000_000_000, future_ns=1_000_000_000)
+        except C.ContractError as exc:
+            self.rejected = getattr(self, 'rejected', 0) + 1
+            if self.rejected <= 10 or self.rejected % 1000 == 0:  # (only until the first)
+                self.get_logger().warning(f'rejected joint_states ({self.rejected} so far): '
+                                          f'{exc}')
+            return
+        self.epoch_ns = stamp
         self.get_logger().info(f'profile t = 0 at the first joint_states sample '
                                f'({self.epoch_ns * 1e-9:.6f} s)')
         self.publish_from(0)

@@ -143,3 +143,35 @@ def test_controller_input_fuzz_and_lost_states(tmp_path):
     assert 'no valid joint_states for' in out and 'joint_states resumed after' in out
     assert 'rejected joint_states' in out and 'rejected reference' in out
     print(json.dumps(report))
+
+
+def test_reference_start_only_from_a_valid_state(tmp_path):
+    """The reference profile's t = 0 is the first *valid* joint_states sample: a bad one
+    (NaN, unknown joint, a stamp 100 s ahead or behind) cannot shift or start it."""
+    pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
+    ref = Proc.node('eha_reference', 'eha_control.reference_node', pf, 57, tmp_path)
+    try:
+        with Listener(57, [C.REFERENCE]) as lis:
+            pub = lis.publisher(C.JOINT_STATES)
+            end = time.monotonic() + 30
+            while pub.get_subscription_count() < 1 and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            now = time.time_ns()
+            for m in (_state(now, [JOINT], [math.nan], [0.0], [0.0]),
+                      _state(now, ['elbow'], [0.0], [0.0], [0.0]),
+                      _state(now, [JOINT], [0.0], [], [0.0]),
+                      _state(now + 100_000_000_000, [JOINT], [0.0], [0.0], [0.0]),
+                      _state(now - 100_000_000_000, [JOINT], [0.0], [0.0], [0.0])):
+                pub.publish(m)
+                time.sleep(0.02)
+            time.sleep(0.5)
+            assert not lis.msgs(C.REFERENCE.name), 'a bad state started the reference'
+            good = time.time_ns()
+            pub.publish(_state(good, [JOINT], [0.0], [0.0], [0.0]))
+            refs = lis.wait_until(C.REFERENCE.name, lambda m: len(m) > 0, 10)
+            assert refs and C.time_to_ns(refs[0].header.stamp) == good
+    finally:
+        code = ref.stop()
+    assert code == 0
+    assert ref.output().count('rejected joint_states') == 5, ref.output()[-2000:]
