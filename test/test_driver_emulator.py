@@ -27,7 +27,10 @@ DURATION = 3.0
 
 
 def test_eha_run_plant_emulator_tracks(tmp_path):
-    values = params_with(STABLE_SETS + ('eha_sim.seed=3', 'eha_reference.profile=step'))
+    # the default design (config/eha.yaml): the emulator's two unsynchronised clocks add a
+    # sample of delay, which it takes in its stride (offline, 2 samples: 8 um RMS on this step)
+    values = params_with(('eha_sim.seed=3', 'eha_reference.profile=step'),
+                         base=REPO / 'config' / 'eha.yaml')
     pf = write_params(tmp_path / 'p.yaml', values)
     r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
                         '--plant', 'emulator', '--duration', str(DURATION), '--json',
@@ -40,9 +43,9 @@ def test_eha_run_plant_emulator_tracks(tmp_path):
     assert m['status'] == 'complete' and 'eha_emulator' in m['exit_codes']
     assert 900.0 < m['rate_hz'] < 1100.0
     assert m['samples'] > 0.8 * DURATION * 1000
-    # a 10 mm step: standing still would be 9.5 mm RMS; one more sample of delay than the sim
-    # (two unsynchronised clocks) -- offline 1-3 samples give 0.5-1.5 mm
-    assert m['rms_e1_m'] is not None and m['rms_e1_m'] < 6e-3, m  # loose: shared CPU
+    # a 10 mm step: standing still would be ~9 mm RMS (loose: lost commands and watchdog
+    # trips on this shared CPU)
+    assert m['rms_e1_m'] is not None and m['rms_e1_m'] < 2e-3, m
     assert 'plant emulator' in r.stderr
 
 
