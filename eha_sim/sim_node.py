@@ -34,7 +34,10 @@ Node-local parameters (besides the schema's ``eha_sim`` section): ``duration`` [
 ``round(duration * rate) + 1`` samples, as ``offline.simulate``; 0 = until shut down),
 ``summary_file`` (JSON written when the run ends and at exit: rate, lost commands, RTT
 percentiles), ``wait_for_subscribers`` (``sim/ground_truth`` subscriptions to wait for before
-sample 0, e.g. a monitor or recorder).  Loop statistics also go to ``/diagnostics`` at 1 Hz.
+sample 0, e.g. a monitor or recorder), and the safety layer's (``SAFETY_EXTRAS``:
+``command_timeout``, ``safe_current``, ``position_min``/``position_max``, ``velocity_limit``,
+``max_command_age``, ``fault_holdoff``; see ``docs/hardware.md``).  Loop statistics and the
+safety counters also go to ``/diagnostics`` at 1 Hz (and at once on a fault or an e-stop).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ loaded by ``stress-ng --cpu 2``, counting every deadline miss of the plant loop 
 safety layer did about it.
 
     .venv/bin/python test/bench_safety_load.py [--plant sim|emulator] [--duration 30]
-        [--no-stress] [--domain 57]
+        [--no-stress] [--domain 57] [--config stable|default]
 
 Prints one JSON object: the plant node's summary counters (deadline misses = ticks more than
 half a period late or skipping samples, missed samples, lost/late commands, watchdog trips,
@@ -33,9 +33,16 @@ def main() -> int:
     ap.add_argument('--duration', type=float, default=30.0)
     ap.add_argument('--no-stress', action='store_true')
     ap.add_argument('--domain', type=int, default=57)
+    ap.add_argument('--config', choices=('stable', 'default'), default='stable',
+                    help="stable: paper.yaml + the tests' pole placement (ros_util."
+                    'STABLE_SETS); default: config/eha.yaml')
     opts = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='eha_bench_load_'))
-    pf = write_params(tmp / 'p.yaml', params_with(STABLE_SETS + ('eha_sim.seed=1',)))
+    if opts.config == 'default':
+        values = params_with(('eha_sim.seed=1',), base=REPO / 'config' / 'eha.yaml')
+    else:
+        values = params_with(STABLE_SETS + ('eha_sim.seed=1',))
+    pf = write_params(tmp / 'p.yaml', values)
     stress = None
     if not opts.no_stress:
         exe = shutil.which('stress-ng')
@@ -68,7 +75,8 @@ def main() -> int:
             'lost_commands', 'late_commands', 'watchdog_trips', 'watchdog_samples',
             'last_trip_latency_s', 'rtt_p50_s', 'rtt_p99_s', 'rtt_max_s', 'saturated',
             'rejected_total', 'driver_faults', 'fault_samples')
-    out = {'plant': opts.plant, 'stress': not opts.no_stress, 'duration_s': opts.duration,
+    out = {'plant': opts.plant, 'config': opts.config, 'stress': not opts.no_stress,
+           'duration_s': opts.duration,
            'exit_code': r.returncode, 'status': m.get('status'),
            **{k: s.get(k) for k in keys},
            'rms_e1_m': m.get('rms_e1_m'), 'stable': m.get('stable'),
