@@ -29,12 +29,33 @@ _NODES = (
      '`preview` points on the sample grid'),
 )
 
+#: nodes that are not in the shared params schema (their parameters are all node-local)
+_OTHER_NODES = (
+    ('eha_driver', 'eha_driver_node', 'eha_sim.driver_node',
+     'the plant side for a real actuator: the same plant node and safety layer as `eha_sim`, '
+     'over a UDP driver (wire format `eha_sim.wire`); `eha_emulator` is a device emulator '
+     'for it.  Its section in the params file is `eha_driver` (the `eha_sim` names that apply '
+     'to a plant: `rate_hz`, `joint_name`, `A`, `i_max` and the safety limits)'),
+    ('eha_recorder', 'eha_recorder_node', 'eha_control.recorder_node',
+     'records every contract topic to a rosbag2/MCAP bag (see "Recording and reports")'),
+)
+
 
 def _extras() -> dict[str, tuple]:
+    from eha_control.controller_node import EXTRAS as CTRL_EXTRAS
     from eha_control.reference_node import EXTRAS as REF_EXTRAS
+    from eha_sim.driver_node import DRIVER_EXTRAS
     from eha_sim.sim_node import EXTRAS as SIM_EXTRAS
 
-    return {'eha_sim': SIM_EXTRAS, 'eha_reference': REF_EXTRAS}
+    return {'eha_sim': SIM_EXTRAS, 'eha_controller': CTRL_EXTRAS, 'eha_reference': REF_EXTRAS,
+            'eha_driver': DRIVER_EXTRAS}
+
+
+def _service_rows() -> list[str]:
+    rows = ['| service | type | server | meaning |', '|---|---|---|---|']
+    rows += [f'| `{s.name}` | `{s.type_name}` | {s.server} | {s.meaning} |'
+             for s in C.SERVICES]
+    return rows
 
 
 def _param_rows(node: str) -> list[str]:
@@ -68,12 +89,16 @@ def render() -> str:
         '',
         C.markdown_table(),
         '',
+        '### Services',
+        '',
+        *_service_rows(),
+        '',
         '### Nodes',
         '',
         '| node | console script | module | role |',
         '|---|---|---|---|',
     ]
-    for name, exe, mod, role in _NODES:
+    for name, exe, mod, role in _NODES + _OTHER_NODES:
         out.append(f'| `{name}` | `{exe}` | `{mod}` | {role} |')
     out += [
         '',
@@ -110,7 +135,15 @@ def render() -> str:
             out.append(f'| `{e.name}` | {type(e.default).__name__} | `{e.default!r}` | '
                        f'{rng} (node-local, read only) | | {e.description} |')
         out.append('')
+    out += ['#### `eha_driver` (besides the plant safety parameters of `eha_sim`)', '',
+            '| parameter | type | default | allowed | unit | description |',
+            '|---|---|---|---|---|---|']
+    for e in extras.get('eha_driver', ()):
+        rng = f'[{e.lo:g}, {e.hi:g}]' if e.lo is not None and e.hi is not None else ''
+        out.append(f'| `{e.name}` | {type(e.default).__name__} | `{e.default!r}` | '
+                   f'{rng} (node-local, read only) | | {e.description} |')
     out += [
+        '',
         '### Running',
         '',
         'One command (starts the three nodes as processes, shows progress on stderr, stops '
