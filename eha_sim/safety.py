@@ -44,7 +44,7 @@ class SafetyConfig:
 
 
 #: node parameters of the safety layer: (name, default, description, lo, hi); the plant
-#: nodes declare them (``eha_sim.sim_node.EXTRAS``), ``docs/hardware.md`` explains them
+#: nodes declare them (``eha_sim.sim_node.EXTRAS``), the README ("Bring up your own actuator") explains them
 SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
     ('command_timeout', 0.005, 'command watchdog [s]: no valid valve_command received for '
      'this long (steady clock) -> safe_current, latched until commands resume', 1.0e-4, 10.0),

@@ -36,7 +36,7 @@ Node-local parameters (besides the schema's ``eha_sim`` section): ``duration`` [
 percentiles), ``wait_for_subscribers`` (``sim/ground_truth`` subscriptions to wait for before
 sample 0, e.g. a monitor or recorder), and the safety layer's (``SAFETY_EXTRAS``:
 ``command_timeout``, ``safe_current``, ``position_min``/``position_max``, ``velocity_limit``,
-``max_command_age``, ``fault_holdoff``; see ``docs/hardware.md``).  Loop statistics and the
+``max_command_age``, ``fault_holdoff``; see the README, "Bring up your own actuator").  Loop statistics and the
 safety counters also go to ``/diagnostics`` at 1 Hz (and at once on a fault or an e-stop).
 """
 
