@@ -68,9 +68,9 @@ _used_domains: set[int] = set()
 
 def _free_domain() -> int:
     """A domain of 70-89 whose DDS ports nobody has bound, not used by this bench yet."""
-    from eha_control.bringup import _bound_udp_ports
+    from eha_control.bringup import bound_udp_ports
 
-    bound = _bound_udp_ports()
+    bound = bound_udp_ports()
     doms = list(_domains())
     start = os.getpid() % len(doms)
     order = doms[start:] + doms[:start]

@@ -136,7 +136,8 @@ def _free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _bound_udp_ports() -> set[int]:
+def bound_udp_ports() -> set[int]:
+    """UDP ports bound on this host (from /proc): the DDS ports of the domains in use."""
     ports: set[int] = set()
     for f in ('/proc/net/udp', '/proc/net/udp6'):
         try:
@@ -152,7 +153,7 @@ def _bound_udp_ports() -> set[int]:
 
 def choose_domain_id() -> int:
     """A ROS_DOMAIN_ID whose DDS discovery/user ports nobody has bound here (1-100)."""
-    bound = _bound_udp_ports()
+    bound = bound_udp_ports()
     start = os.getpid() % 100
     for i in range(100):
         d = 1 + (start + i) % 100

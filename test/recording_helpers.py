@@ -13,6 +13,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from eha_control.bringup import bound_udp_ports
+
 REPO = Path(__file__).resolve().parent.parent
 HERE = Path(__file__).resolve().parent
 
@@ -20,24 +22,10 @@ HERE = Path(__file__).resolve().parent
 DOMAIN_RANGE = range(30, 50)
 
 
-def _bound_udp_ports() -> set[int]:
-    ports: set[int] = set()
-    for f in ('/proc/net/udp', '/proc/net/udp6'):
-        try:
-            lines = Path(f).read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            parts = line.split()
-            if len(parts) > 1 and ':' in parts[1]:
-                ports.add(int(parts[1].rsplit(':', 1)[1], 16))
-    return ports
-
-
 def free_domain() -> int:
     """A domain of ``DOMAIN_RANGE`` whose DDS ports nobody has bound (an ``eha run`` without
     ROS_DOMAIN_ID picks any free domain, so a fixed one can collide with someone's run)."""
-    bound = _bound_udp_ports()
+    bound = bound_udp_ports()
     n = len(DOMAIN_RANGE)
     start = (os.getpid() + int(time.time())) % n
     for i in range(n):

@@ -46,9 +46,9 @@ def domain() -> Iterable[int]:
     """A private ROS_DOMAIN_ID in 10-29 for one test: no DDS port of it bound on this host,
     and claimed with a lock file, so two test runs at once (another engineer running these
     tests too) never share a domain."""
-    from eha_control.bringup import _bound_udp_ports
+    from eha_control.bringup import bound_udp_ports
 
-    bound = _bound_udp_ports()
+    bound = bound_udp_ports()
     start = os.getpid() % 20
     for i in range(20):
         d = 10 + (start + i) % 20
