@@ -176,26 +176,33 @@ def stop_all(procs: dict[str, NodeProcess]) -> dict[str, int]:
 
 
 class Listener:
-    """An in-test rclpy node (own Context) collecting messages from contract topics."""
+    """An in-test rclpy node (own Context) collecting messages from contract topics.
+
+    Subclasses (test/safety_util.py) set their own domain range, node name, spin period and
+    what ``_saver`` stores; ``msgs`` is what ``wait_until`` hands to its predicate."""
+
+    DOMAINS = range(10, 30)
+    NAME = 'eha_test_listener'
+    SPIN_S = 0.05
 
     def __init__(self, domain: int, topics: Iterable[Any], depth: int = 5000,
-                 name: str = 'eha_test_listener') -> None:
+                 name: str | None = None) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
         from rclpy.qos import QoSProfile
 
-        assert 10 <= domain <= 29
+        assert domain in self.DOMAINS
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node(name, context=self.context)
+        self.node = rclpy.create_node(name or self.NAME, context=self.context)
         self.messages: dict[str, list[Any]] = {}
         self.lock = threading.Lock()
         for topic in topics:
             q = topic.qos()
-            qos = QoSProfile(history=q.history, depth=depth, reliability=q.reliability,
-                             durability=q.durability)
+            qos = QoSProfile(history=q.history, depth=max(depth, q.depth),
+                             reliability=q.reliability, durability=q.durability)
             self.messages[topic.name] = []
             self.node.create_subscription(topic.type, topic.name, self._saver(topic.name), qos)
         self.executor = EventsExecutor(context=self.context)
@@ -212,11 +219,14 @@ class Listener:
 
     def _spin(self) -> None:
         while not self._stop and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.05)
+            self.executor.spin_once(timeout_sec=self.SPIN_S)
 
     def get(self, name: str) -> list[Any]:
         with self.lock:
             return list(self.messages[name])
+
+    def msgs(self, name: str) -> list[Any]:
+        return self.get(name)
 
     def wait_for(self, name: str, count: int, timeout: float) -> list[Any]:
         end = time.monotonic() + timeout
@@ -231,11 +241,11 @@ class Listener:
         """Messages of ``name`` once ``done(messages)`` is true (or at the timeout)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            got = self.get(name)
+            got = self.msgs(name)
             if done(got):
                 return got
-            time.sleep(0.05)
-        return self.get(name)
+            time.sleep(self.SPIN_S)
+        return self.msgs(name)
 
     def close(self) -> None:
         import rclpy

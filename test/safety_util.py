@@ -11,13 +11,13 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from eha_msgs_py import contract as C
+import ros_util  # noqa: E402
 from ros_util import REPO, STABLE_SETS, params_with, write_params  # noqa: F401
 
 DOMAINS = range(50, 70)
@@ -106,34 +106,16 @@ def children(pid: int) -> dict[int, str]:
     return out
 
 
-class Listener:
+class Listener(ros_util.Listener):
     """In-test rclpy node (own Context): subscriptions saving (receive time ns, msg),
     publishers and service clients on demand."""
 
-    def __init__(self, domain: int, topics: Iterable[Any] = (), depth: int = 10000) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.experimental import EventsExecutor
-        from rclpy.qos import QoSProfile
+    DOMAINS = DOMAINS
+    NAME = 'eha_safety_test'
+    SPIN_S = 0.02
 
-        assert domain in DOMAINS
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node('eha_safety_test', context=self.context)
-        self.messages: dict[str, list[tuple[int, Any]]] = {}
-        self.lock = threading.Lock()
-        for topic in topics:
-            q = topic.qos()
-            qos = QoSProfile(history=q.history, depth=max(depth, q.depth),
-                             reliability=q.reliability, durability=q.durability)
-            self.messages[topic.name] = []
-            self.node.create_subscription(topic.type, topic.name, self._saver(topic.name), qos)
-        self.executor = EventsExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._stop = False
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+    def __init__(self, domain: int, topics: Iterable[Any] = (), depth: int = 10000) -> None:
+        super().__init__(domain, topics, depth)
 
     def _saver(self, name: str) -> Any:
         def save(msg: Any) -> None:
@@ -142,28 +124,11 @@ class Listener:
                 self.messages[name].append((t, msg))
         return save
 
-    def _spin(self) -> None:
-        while not self._stop and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.02)
-
     def publisher(self, topic: Any) -> Any:
         return self.node.create_publisher(topic.type, topic.name, topic.qos())
 
-    def get(self, name: str) -> list[tuple[int, Any]]:
-        with self.lock:
-            return list(self.messages[name])
-
     def msgs(self, name: str) -> list[Any]:
         return [m for _, m in self.get(name)]
-
-    def wait_until(self, name: str, done: Any, timeout: float) -> list[Any]:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            got = self.msgs(name)
-            if done(got):
-                return got
-            time.sleep(0.02)
-        return self.msgs(name)
 
     def call(self, service: Any, timeout: float = 10.0) -> Any:
         clients = self.__dict__.setdefault('_clients', {})
@@ -178,21 +143,6 @@ class Listener:
         while not fut.done() and time.monotonic() < end:
             time.sleep(0.01)
         return fut.result()
-
-    def close(self) -> None:
-        import rclpy
-
-        self._stop = True
-        self.thread.join(5.0)
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-    def __enter__(self) -> Listener:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 def diag_values(msgs: list[Any], name_prefix: str) -> dict[str, str]:
