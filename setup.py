@@ -45,6 +45,7 @@ setup(
             'eha_recorder_node = eha_control.recorder_node:main',
             'eha_driver_node = eha_sim.driver_node:main',
             'eha_emulator = eha_sim.emulator:main',
+            'eha_composed = eha_control.composed:main',
         ],
     },
 )

@@ -16,8 +16,12 @@ Phases (one invocation, every child process ended before it returns):
   publish periods (``period_*_us``, from the receive times of ``sim/ground_truth`` in the
   monitor, which the sim publishes right after ``joint_states`` in the same tick), RTT
   percentiles and lost commands (sim summary), CPU per node (``/proc``, % of one core);
-* ``lockstep``: ``eha run --mode lockstep`` samples per second (three processes).  The
-  package cannot compose the nodes in one process, so the one-process figure is null.
+* ``realtime_one_process``: the ``realtime`` phase with ``eha run --one-process`` (the three
+  nodes in one ``eha_composed`` process, one executor); ``cpu_percent_total`` is that
+  process's CPU;
+* ``lockstep`` and ``lockstep_one_process``: ``eha run --mode lockstep`` samples per second,
+  three processes and one (``lockstep_samples_per_s``, ``..._one_process``).  Both include
+  ``eha run``'s monitor, a fourth process that receives two topics per sample.
 
 ``--runs N`` repeats every phase N times and reports the median of every number (the
 per-run values under ``runs``).  ``--duration`` bounds each realtime phase (default 5 s);
@@ -474,8 +478,10 @@ def run_bringup(args: list[str], domain: int) -> tuple[int, dict[str, Any], list
 _LOOP_NODES = ('eha_sim', 'eha_controller', 'eha_reference')
 
 
-def measure_realtime(duration: float, record: bool, tmp: Path) -> dict[str, Any]:
+def measure_realtime(duration: float, record: bool, tmp: Path,
+                     one_process: bool = False) -> dict[str, Any]:
     args = ['--mode', 'realtime', '--duration', f'{duration:g}']
+    args += ['--one-process'] if one_process else []
     bag = tmp / f'bag_{time.monotonic_ns()}'
     args += ['--bag', str(bag)] if record else ['--no-record']
     rc, res, recv, err = run_bringup(args, _free_domain())
@@ -484,7 +490,7 @@ def measure_realtime(duration: float, record: bool, tmp: Path) -> dict[str, Any]
     periods = np.diff(np.asarray(recv, dtype=np.int64)).tolist() if len(recv) > 1 else []
     p = _percentiles_us(periods)
     cpu = {n: _r(v, 1) for n, v in (res.get('cpu_percent') or {}).items()}
-    loop = [cpu.get(n) for n in _LOOP_NODES]
+    loop = [cpu.get(n) for n in (('eha_composed',) if one_process else _LOOP_NODES)]
     us = (lambda v: None if v is None else round(v * 1e6, 1))  # noqa: E731
     out = {
         'status': res.get('status'),
@@ -503,14 +509,16 @@ def measure_realtime(duration: float, record: bool, tmp: Path) -> dict[str, Any]
         'cpu_percent': cpu,
         'cpu_percent_total': _r(sum(loop), 1) if all(v is not None for v in loop) else None,
         'recorder': record,
+        'one_process': one_process,
     }
     _phase_health(out, res, err)
     return out
 
 
-def measure_lockstep(duration: float) -> dict[str, Any]:
+def measure_lockstep(duration: float, one_process: bool = False) -> dict[str, Any]:
     rc, res, _, err = run_bringup(['--mode', 'lockstep', '--duration', f'{duration:g}',
-                                   '--no-record'], _free_domain())
+                                   '--no-record', *(['--one-process'] if one_process else [])],
+                                  _free_domain())
     cpu = {n: _r(v, 1) for n, v in (res.get('cpu_percent') or {}).items()}
     out = {
         'status': res.get('status'),
@@ -518,6 +526,7 @@ def measure_lockstep(duration: float) -> dict[str, Any]:
         'samples': res.get('sim_samples'),
         'lockstep_samples_per_s': _r(res.get('rate_hz'), 1),
         'cpu_percent': cpu,
+        'one_process': one_process,
     }
     _phase_health(out, res, err)
     return out
@@ -565,9 +574,16 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
         'rtt_p99_le_400us': ok(rt.get('rtt_p99_us'), lambda v: v <= 400),
         'three_nodes_le_60pct': ok(rt.get('cpu_percent_total'), lambda v: v <= 60),
         'lockstep_ge_5000': ok(r.get('lockstep_samples_per_s'), lambda v: v >= 5000),
+        'lockstep_one_process_ge_5000': ok(r.get('lockstep_samples_per_s_one_process'),
+                                           lambda v: v >= 5000),
         'controller_step_le_3us': ok(r.get('controller_step_us'), lambda v: v <= 3),
         'offline_ge_50x': ok(r.get('offline_realtime_factor'), lambda v: v >= 50),
     }
+
+
+_PHASES = ('pure', 'executors', 'realtime', 'realtime_recorder', 'realtime_one_process',
+           'lockstep', 'lockstep_one_process')
+_ROS_PHASES = _PHASES[1:]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -582,9 +598,8 @@ def build_parser() -> argparse.ArgumentParser:
                     '(without it: the same object, indented)')
     ap.add_argument('--no-ros', action='store_true', help='only the pure (in-process) figures')
     ap.add_argument('--skip', action='append', default=[], metavar='PHASE',
-                    choices=('pure', 'executors', 'realtime', 'realtime_recorder', 'lockstep'),
-                    help='leave a phase out (repeatable): pure, executors, realtime, '
-                    'realtime_recorder, lockstep')
+                    choices=_PHASES, help='leave a phase out (repeatable): '
+                    + ', '.join(_PHASES))
     return ap
 
 
@@ -592,7 +607,7 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     r: dict[str, Any] = {}
     skip = set(opts.skip)
     if opts.no_ros:
-        skip |= {'executors', 'realtime', 'realtime_recorder', 'lockstep'}
+        skip |= set(_ROS_PHASES)
     if 'pure' not in skip:
         _err('pure: controller step, plant step, offline 2 s')
         r.update(measure_pure())
@@ -604,12 +619,20 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     if 'realtime_recorder' not in skip:
         _err(f'realtime with the recorder: {opts.duration:g} s')
         r['realtime_recorder'] = measure_realtime(opts.duration, True, tmp)
+    if 'realtime_one_process' not in skip:
+        _err(f'realtime, one process (eha_composed), no recorder: {opts.duration:g} s')
+        r['realtime_one_process'] = measure_realtime(opts.duration, False, tmp,
+                                                     one_process=True)
     if 'lockstep' not in skip:
         _err(f'lockstep: {opts.duration:g} simulated s')
         ls = measure_lockstep(opts.duration)
         r['lockstep'] = ls
         r['lockstep_samples_per_s'] = ls['lockstep_samples_per_s']
-        r['lockstep_samples_per_s_one_process'] = None
+    if 'lockstep_one_process' not in skip:
+        _err(f'lockstep, one process (eha_composed): {opts.duration:g} simulated s')
+        ls = measure_lockstep(opts.duration, one_process=True)
+        r['lockstep_one_process'] = ls
+        r['lockstep_samples_per_s_one_process'] = ls['lockstep_samples_per_s']
     return r
 
 
@@ -633,16 +656,13 @@ def main(argv: list[str] | None = None) -> int:
                 _err(f'run {i + 1} of {opts.runs}')
             runs.append(_one_run(opts, Path(d)))
     result.update(merge_runs(runs))
-    if 'lockstep' in result:
-        result['lockstep_one_process_note'] = (
-            'null: the nodes run only as separate processes (no composition in this package)')
     result['targets'] = _targets(result)
     result['machine']['load_average_at_end'] = [round(v, 2) for v in os.getloadavg()]
     result['bench_wall_s'] = round(time.monotonic() - t0, 1)
     if opts.runs > 1:
         result['per_run'] = runs
     print(json.dumps(result, indent=None if opts.json else 1))
-    failed = [n for n in ('realtime', 'realtime_recorder', 'lockstep')
+    failed = [n for n in _ROS_PHASES[1:]
               if n in result and result[n].get('status') != 'complete']
     if failed:
         _err(f'phase(s) failed: {", ".join(failed)}')

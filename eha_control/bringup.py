@@ -37,7 +37,9 @@ __all__ = ['Monitor', 'ProcessSpec', 'build_parser', 'choose_domain_id', 'main',
            'process_specs', 'ros_arg']
 
 #: the plant side: when it dies the run cannot go on (its end is still waited for)
-PLANT_PROCESSES = frozenset({'eha_sim', 'eha_emulator'})
+PLANT_PROCESSES = frozenset({'eha_sim', 'eha_emulator', 'eha_composed'})
+#: ``--one-process``: the process that holds the sim, controller and reference nodes
+COMPOSED_PROCESS = 'eha_composed'
 _STOP_SIGNALS = ((signal.SIGINT, 10.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0))
 
 
@@ -80,12 +82,19 @@ def ros_arg(node: str, name: str, value: Any) -> list[str]:
 def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, duration: float,
                   summary_file: Path, monitors: int = 1, record: Path | None = None,
                   params_file: Path | None = None, plant: str = 'sim',
-                  device_port: int = 47800) -> list[ProcessSpec]:
+                  device_port: int = 47800, one_process: bool = False) -> list[ProcessSpec]:
     """The node processes; ``overrides`` are the values given on the command line.
 
     ``plant='emulator'``: the plant side is the UDP driver node (named ``eha_sim``, so the
     file's ``eha_sim`` section and ``--set eha_sim.*`` reach it) talking to ``eha_emulator``
-    on ``device_port`` (the emulator runs the plant model of the same section)."""
+    on ``device_port`` (the emulator runs the plant model of the same section).
+
+    ``one_process``: the three nodes run in one ``eha_composed`` process (one executor;
+    ``eha_control.composed``); its command line carries every node's ``-p node:name:=``
+    values, which rcl hands to the node of that name.  The plant must be the sim."""
+    if one_process and plant != 'sim':
+        msg = f'one_process needs the simulated plant, not {plant!r}'
+        raise ValueError(msg)
     plant_spec = (ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node') if plant == 'sim'
                   else ProcessSpec('eha_sim', 'eha_driver_node', 'eha_sim.driver_node',
                                    ['-r', '__node:=eha_sim']))
@@ -111,6 +120,13 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         watchers += 1
     # --- end eha_recorder
     sim = specs[0]
+    if one_process:  # the node specs become one process (their -p values are node-prefixed)
+        from eha_control.composed import COMPOSED_NODES
+
+        loop = [s for s in specs if s.name in COMPOSED_NODES]
+        sim = ProcessSpec(COMPOSED_PROCESS, 'eha_composed', 'eha_control.composed',
+                          [a for s in loop for a in s.ros_args])
+        specs = [sim, *(s for s in specs if s.name not in COMPOSED_NODES)]
     sim.ros_args += ros_arg('eha_sim', 'duration', float(duration))
     sim.ros_args += ros_arg('eha_sim', 'summary_file', str(summary_file))
     sim.ros_args += ros_arg('eha_sim', 'wait_for_subscribers', watchers)
@@ -329,6 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--plant', choices=('sim', 'emulator'), default='sim',
                     help='the plant side: sim (eha_sim node) or emulator (the UDP driver node '
                     'eha_driver_node against eha_emulator on 127.0.0.1, realtime only)')
+    ap.add_argument('--one-process', action='store_true',
+                    help='run the sim, controller and reference nodes in one process with one '
+                    'executor (eha_composed: intra-process delivery, less CPU per sample; '
+                    'simulated plant only)')
     ap.add_argument('--timeout', type=float, metavar='S', help='give up after S wall seconds '
                     '(default: realtime duration + 60, lockstep 30 + 10 x duration)')
     ap.add_argument('--log-dir', metavar='DIR', help='keep node logs here (default: a '
@@ -412,6 +432,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         print('eha run: eha_sim.rate_hz and eha_controller.rate_hz differ', file=err)
         return 2
     lockstep = opts.mode == 'lockstep'
+    if opts.one_process and opts.plant != 'sim':
+        print(f'eha run: --one-process runs the simulated plant only (not --plant {opts.plant}):'
+              ' a hardware driver keeps its own process', file=err)
+        return 2
     if lockstep and opts.plant != 'sim':
         print(f'eha run: --plant {opts.plant} runs in real time only (--mode realtime)',
               file=err)
@@ -436,10 +460,13 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     summary_file.unlink(missing_ok=True)
     specs = process_specs(overrides, lockstep=lockstep, duration=opts.duration,
                           summary_file=summary_file, record=bag, params_file=params_file,
-                          plant=opts.plant, device_port=_free_udp_port())
+                          plant=opts.plant, device_port=_free_udp_port(),
+                          one_process=opts.one_process)
     timeout = opts.timeout or (opts.duration + 60.0 if not lockstep
                                else 30.0 + 10.0 * opts.duration)
-    print(f'eha run: {opts.mode}, plant {opts.plant}, {opts.duration:g} s, params {params_file}, '
+    print(f'eha run: {opts.mode}, plant {opts.plant}'
+          f'{" (one process)" if opts.one_process else ""}, {opts.duration:g} s, '
+          f'params {params_file}, '
           f'ROS_DOMAIN_ID={domain}, logs {log_dir}', file=err)
     if bag is not None:  # --- eha_recorder (issue 4)
         print(f'eha run: recording to {bag}', file=err)
@@ -561,6 +588,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                    'noise': sim_v['noise'], 'observer': ctrl_v['observer'],
                    'seed': sim_v['seed'], 'wall_s': wall})
     result['mode'] = opts.mode
+    result['one_process'] = opts.one_process
     result['status'] = status
     # CPU of each node process while samples flowed (from /proc), % of one core
     result['cpu_percent'] = {

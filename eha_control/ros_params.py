@@ -37,6 +37,7 @@ __all__ = [
     'diagnostic_array',
     'param_sources',
     'run_node',
+    'run_nodes',
 ]
 
 _FMAX = sys.float_info.max
@@ -246,6 +247,19 @@ def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None,
     ``factory(args=...)`` builds the node; a ``ConfigError`` it raises is logged as fatal
     and gives exit code 2.  A node may set ``node.exit_code``.
     """
+    return run_nodes([factory], args, logger_name)
+
+
+def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | None = None,
+              logger_name: str = 'eha') -> int:
+    """``run_node`` for several nodes in one process: one context, one EventsExecutor.
+
+    The nodes are built in order (a ``ConfigError`` from any of them: exit code 2, the ones
+    already built are destroyed); the loop ends on SIGINT/SIGTERM, at rclpy shutdown or
+    when any node sets ``finished``.  The exit code is the largest ``exit_code`` of them.
+    Between nodes of one process Fast DDS delivers intra-process: a publication reaches the
+    subscriber's callback through the executor's queue, with no thread hand-off.
+    """
     import signal
 
     import rclpy
@@ -269,29 +283,41 @@ def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None,
         rclpy.logging.get_logger(logger_name).fatal(
             f'{where}: cannot parse the ROS arguments / params file: {exc}')
         return 2
-    node = None
+    nodes: list[Any] = []
     code = 0
+
+    def exit_code() -> int:
+        return max((int(getattr(n, 'exit_code', 0)) for n in nodes), default=0)
+
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        node = factory(args=args)
+        for factory in factories:
+            nodes.append(factory(args=args))
         executor = EventsExecutor()
-        executor.add_node(node)
+        for node in nodes:
+            executor.add_node(node)
         if os.environ.get('EHA_GC_FREEZE', '1') != '0':
             # everything built so far (modules, node, messages) moves to the permanent
             # generation: a full collection at 1 kHz then scans only what the loop creates,
             # instead of a multi-millisecond pause that makes a tick late
             gc.collect()
             gc.freeze()
-        while rclpy.ok() and not stop and not getattr(node, 'finished', False):
-            executor.spin_once(timeout_sec=0.1)
-        code = int(getattr(node, 'exit_code', 0))
+        if len(nodes) == 1:
+            node = nodes[0]
+            while rclpy.ok() and not stop and not getattr(node, 'finished', False):
+                executor.spin_once(timeout_sec=0.1)
+        else:
+            while rclpy.ok() and not stop and not any(getattr(n, 'finished', False)
+                                                      for n in nodes):
+                executor.spin_once(timeout_sec=0.1)
+        code = exit_code()
     except ConfigError as exc:
         rclpy.logging.get_logger(logger_name).fatal(f'invalid configuration: {exc}')
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
-        code = int(getattr(node, 'exit_code', 0)) if node is not None else 0
+        code = exit_code()
     finally:
-        if node is not None:
+        for node in reversed(nodes):
             close = getattr(node, 'close', None)
             if close is not None:
                 close()

@@ -52,11 +52,18 @@ def test_bench_json(tmp_path):
         for n in NODES:
             assert _num(rt['cpu_percent'][n]) and 0.0 <= rt['cpu_percent'][n] < 200.0, rt
         assert 0.0 < rt['cpu_percent_total'] < 400.0
+    one = m['realtime_one_process']
+    assert one['status'] == 'complete' and one['one_process'] is True, one
+    assert 500.0 < one['loop_rate_hz'] < 1500.0, one
+    assert set(one['cpu_percent']) == {'eha_composed', 'eha_run'}, one
+    assert one['cpu_percent_total'] == one['cpu_percent']['eha_composed']
     assert 'eha_recorder' in m['realtime_recorder']['cpu_percent']
     assert 'eha_recorder' not in m['realtime']['cpu_percent']
 
     assert _num(m['lockstep_samples_per_s']) and m['lockstep_samples_per_s'] > 100.0
-    assert m['lockstep_samples_per_s_one_process'] is None
+    assert m['lockstep_one_process']['status'] == 'complete'
+    assert _num(m['lockstep_samples_per_s_one_process'])
+    assert m['lockstep_samples_per_s_one_process'] > 100.0
 
     assert 0.0 < m['controller_step_us'] < 1000.0
     assert 0.0 < m['sim_step_us'] < 1000.0

@@ -87,3 +87,59 @@ def test_eha_run_lockstep_json_matches_offline_metrics(tmp_path, domain):
     assert m['stable'] == ref['stable']
     assert m['lost_commands'] == 0 and m['rate_hz'] > 0
     assert m['rtt_p50_s'] is not None and m['rtt_p50_s'] <= m['rtt_p99_s']
+
+
+def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
+    """``eha_composed`` (the three nodes in one process, one executor) is the same loop:
+    x1 and u at every sample as ``offline.simulate`` (1e-9), seen through DDS from outside;
+    its node-prefixed ``-p`` values reach the sim only."""
+    from ros_util import NodeProcess
+
+    values = params_with(SETS)
+    ref = offline.simulate(values, DURATION, delay=1)
+    n = len(ref.t)
+    pf = write_params(tmp_path / 'p.yaml', values)
+    args = ['--ros-args', '--params-file', str(pf), '-p', 'use_sim_time:=true',
+            '-p', f'eha_sim:duration:={DURATION}', '-p', 'eha_sim:wait_for_subscribers:=1',
+            '-p', f'eha_sim:summary_file:={tmp_path / "summary.json"}']
+    dt_ns = round(1e9 / values['eha_sim']['rate_hz'])
+    last_ns = (n - 1) * dt_ns
+    with Listener(domain, [C.GROUND_TRUTH, C.CONTROLLER_STATE]) as lis:
+        proc = NodeProcess('eha_composed', args, domain, tmp_path,
+                           module='eha_control.composed')
+        try:
+            def has_last(msgs):
+                return any(C.time_to_ns(m.header.stamp) == last_ns for m in msgs)
+
+            truth = lis.wait_until(C.GROUND_TRUTH.name, has_last, timeout=90.0)
+            ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_last, timeout=10.0)
+            names = {nm for nm, _ns in lis.node.get_node_names_and_namespaces()}
+        finally:
+            code = proc.stop()
+    assert code == 0, proc.output()[-2000:]
+    assert {'eha_sim', 'eha_controller', 'eha_reference'} <= names, names
+    x1 = {C.time_to_ns(m.header.stamp) // dt_ns: m.position[0] for m in truth}
+    assert sorted(x1) == list(range(n))
+    np.testing.assert_allclose([x1[k] for k in range(n)], ref.x[:, 0], rtol=0.0, atol=1e-9)
+    u = {C.time_to_ns(m.header.stamp) // dt_ns: m.position[5] for m in ctrl}
+    ks = sorted(k for k in u if k < n)
+    assert len(ks) >= n - 1
+    np.testing.assert_allclose([u[k] for k in ks], ref.u[ks], rtol=0.0, atol=1e-9)
+    summary = json.loads((tmp_path / 'summary.json').read_text())
+    assert summary['samples'] == n and summary['lost_commands'] == 0
+
+
+def test_eha_run_one_process_realtime(tmp_path, domain):
+    """``eha run --one-process`` in real time: one ``eha_composed`` process, a complete run,
+    a stable loop (timing is not asserted: the numbers belong to ``eha bench``)."""
+    values = params_with(SETS)
+    pf = write_params(tmp_path / 'p.yaml', values)
+    r = subprocess.run(eha_run_cmd('--params', str(pf), '--one-process', '--duration', '1',
+                                   '--json'),
+                       env=ros_env(domain), cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout)
+    assert m['status'] == 'complete' and m['one_process'] is True, m
+    assert set(m['exit_codes']) == {'eha_composed'}, m['exit_codes']
+    assert m['stable'] and m['samples'] > 500, m
+    assert set(m['cpu_percent']) == {'eha_composed', 'eha_run'}
