@@ -102,6 +102,15 @@ def render() -> str:
         out.append(f'| `{name}` | `{exe}` | `{mod}` | {role} |')
     out += [
         '',
+        'One process instead of three: `eha_composed` (`eha_control.composed`; `ros2 run '
+        'eha_joint eha_composed --ros-args --params-file FILE`, or `eha run --one-process`) '
+        'builds the same three nodes (same names, parameters and topics) in one context with '
+        'one `EventsExecutor`, the way a component container composes C++ nodes.  Fast DDS '
+        'then delivers between them intra-process, which roughly halves the CPU of the loop; '
+        'one interpreter is also one failure domain, so a hardware plant keeps its own '
+        'process.  Node-specific values on its command line take the node name: '
+        '`-p eha_sim:seed:=3`.',
+        '',
         'Modes, chosen by the standard `use_sim_time` parameter (the same value for every '
         'node):',
         '',

@@ -33,6 +33,7 @@ EXES = (
     'eha_recorder_node',
     'eha_driver_node',
     'eha_emulator',
+    'eha_composed',
 )
 #: What a colcon workspace needs of the source tree.
 SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'config',
