@@ -168,9 +168,11 @@ class ControllerNode(Node):
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._stale_timer = (None if self.lockstep else self.create_timer(
             0.01, self._check_states, clock=Clock(clock_type=ClockType.STEADY_TIME)))
-        self._cmd_msg = C.JointState()
-        self._sig_msg = C.JointState()
-        self._last_u = 0.0
+        # the 1 kHz publications go out as bytes from precompiled CDR writers
+        self._cmd_w = C.CommandWriter(self.joint)
+        self._sig_w = C.SignalsWriter(C.CONTROLLER_SIGNALS)
+        self._cmd_data: bytes | None = None  #: the last valve_command sent (re-sent as is)
+        self._u_sent: float | None = None
         cfg = self.ctrl.cfg
         self.get_logger().info(
             f'{"lockstep" if self.lockstep else "realtime"}: design {cfg.design}, observer '
@@ -196,8 +198,7 @@ class ControllerNode(Node):
                   'step_failures': self.failures, 'waiting': len(self.pending),
                   'last_stamp_ns': self.last_stamp, 'state_lost': self.state_lost,
                   'state_losses': self.state_losses, 'saturated': self.saturated,
-                  'mL_hat_N': self.ctrl.mL_hat, 'u_A': self._cmd_msg.effort[0]
-                  if self._cmd_msg.effort else None,
+                  'mL_hat_N': self.ctrl.mL_hat, 'u_A': self._u_sent,
                   'step_time_mean_s': self._step_ns_sum / n * 1e-9 if n else None,
                   'step_time_max_s': self._step_ns_max * 1e-9,
                   'rejected_total': sum(self.rejected.values())}
@@ -299,8 +300,8 @@ class ControllerNode(Node):
             self._rx_ns = now
         last = self.pending[-1][0] if self.pending else self.last_stamp
         if last is not None and stamp <= last:
-            if stamp == self.last_stamp and not self.pending:
-                self.pub_cmd.publish(self._cmd_msg)  # re-published sample: same answer
+            if stamp == self.last_stamp and not self.pending and self._cmd_data is not None:
+                self.pub_cmd.publish(self._cmd_data)  # re-published sample: same answer
             return
         if self._set_clock is not None:
             self._clock_msg.clock = C.ns_to_time(stamp)
@@ -359,17 +360,17 @@ class ControllerNode(Node):
             self._step_ns_max = dt
         if abs(u) >= self.ctrl.cfg.i_max:
             self.saturated += 1
-        C.make_command(stamp, self.joint, u, self._cmd_msg)
-        self.pub_cmd.publish(self._cmd_msg)
+        data = self._cmd_data = self._cmd_w.pack(stamp, u)
+        self.pub_cmd.publish(data)
+        self._u_sent = u
         self.last_stamp = stamp
         self.processed += 1
         here = self.refs.at(stamp, extrapolate=True) if self.lead_ns else ref
         x1d = here[0] if here is not None else ref[0]
         mL_hat = self.ctrl.mL_hat
-        C.make_signals(stamp, C.CONTROLLER_SIGNALS,
-                       [y1 - x1d, x1d, mL_hat, mL_hat * math.sin(self.d * y1),
-                        self.ctrl.out.x3_star, u], self._sig_msg)
-        self.pub_state.publish(self._sig_msg)
+        self.pub_state.publish(self._sig_w.pack(
+            stamp, (y1 - x1d, x1d, mL_hat, mL_hat * math.sin(self.d * y1),
+                    self.ctrl.out.x3_star, u)))
 
 
 def main(args: list[str] | None = None) -> int:

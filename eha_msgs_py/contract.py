@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any
 
 from builtin_interfaces.msg import Duration, Time
@@ -33,6 +34,7 @@ __all__ = [
     'CLOCK',
     'CONTROLLER_STATE',
     'CONTROLLER_SIGNALS',
+    'CommandWriter',
     'ContractError',
     'DIAGNOSTICS',
     'ESTOP',
@@ -40,13 +42,17 @@ __all__ = [
     'GROUND_TRUTH',
     'GROUND_TRUTH_SIGNALS',
     'JOINT_STATES',
+    'JointStateCdr',
     'REFERENCE',
     'SERVICES',
     'Service',
+    'SignalsWriter',
+    'StateWriter',
     'TOPICS',
     'Topic',
     'VALVE_COMMAND',
     'check_stamp',
+    'clock_cdr',
     'force_from_pressure',
     'make_command',
     'make_reference',
@@ -495,6 +501,142 @@ def read_reference_cdr(data: bytes,
         _finite(vals, REFERENCE.name)
         out.append((base + off, vals))
     return out
+
+
+class JointStateCdr:
+    """A ``JointState`` serialized straight to bytes for ``Publisher.publish(bytes)``.
+
+    The names, ``frame_id`` and the lengths of ``position``, ``velocity`` and ``effort`` are
+    fixed at construction; ``pack(stamp_ns, position, velocity, effort)`` writes the stamp
+    and the values with one precompiled ``struct`` and returns little-endian XCDR1 bytes, as
+    rmw_fastrtps writes them: ``rclpy.serialization.deserialize_message`` gives back the
+    same message (test_contract_cdr; rmw's own bytes differ only in padding, which it leaves
+    uninitialised, and in 8 unused trailing bytes).  On the 1 kHz paths this replaces
+    filling a Python message and converting it at publish (~13 us) with ~5 us.
+    """
+
+    __slots__ = ('names', 'lengths', '_struct', '_consts', 'size')
+
+    def __init__(self, names: Sequence[str], n_position: int, n_velocity: int,
+                 n_effort: int, frame_id: str = '') -> None:
+        self.names = tuple(names)
+        self.lengths = (n_position, n_velocity, n_effort)
+        fmt = ['<4siI']
+        consts: list[bytes] = []
+        chunk = bytearray()
+        off = 8  #: body offset (after the 4-byte encapsulation): the stamp is done
+
+        def u32(v: int) -> None:
+            nonlocal off
+            pad = -off % 4
+            chunk.extend(bytes(pad) + _U32.pack(v))
+            off += pad + 4
+
+        def string(text: str) -> None:
+            nonlocal off
+            raw = text.encode() + b'\x00'
+            u32(len(raw))
+            chunk.extend(raw)
+            off += len(raw)
+
+        string(frame_id)
+        u32(len(self.names))
+        for n in self.names:
+            string(n)
+        for n in self.lengths:
+            u32(n)
+            if n:
+                pad = -off % 8
+                chunk.extend(bytes(pad))
+                off += pad
+                consts.append(bytes(chunk))
+                fmt.append(f'{len(chunk)}s{n}d')
+                chunk.clear()
+                off += 8 * n
+        if chunk:
+            consts.append(bytes(chunk))
+            fmt.append(f'{len(chunk)}s')
+        self._struct = _struct.Struct(''.join(fmt))
+        self._consts = tuple(consts)
+        self.size = self._struct.size
+
+    def pack(self, stamp_ns: int, position: Sequence[float] = (),
+             velocity: Sequence[float] = (), effort: Sequence[float] = ()) -> bytes:
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        args: list[Any] = [_ENCAPSULATION, sec, nsec]
+        consts = iter(self._consts)
+        for field, values, n in zip(('position', 'velocity', 'effort'),
+                                    (position, velocity, effort), self.lengths):
+            if len(values) != n:
+                msg = f'JointStateCdr: {len(values)} values for {field}, of length {n}'
+                raise ContractError(msg)
+            if n:
+                args.append(next(consts))
+                args.extend(values)
+        args.extend(consts)
+        return self._struct.pack(*args)
+
+
+class StateWriter:
+    """``joint_states`` as bytes: ``pack(stamp_ns, x1, x2, force)`` (``make_state``'s message)."""
+
+    __slots__ = ('_pack', '_c')
+
+    def __init__(self, joint: str) -> None:
+        w = JointStateCdr([joint], 1, 1, 1)
+        self._pack = w._struct.pack  # noqa: SLF001 - one call, no per-field checks
+        self._c = w._consts  # noqa: SLF001
+
+    def pack(self, stamp_ns: int, x1: float, x2: float, force: float) -> bytes:
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        c = self._c
+        return self._pack(_ENCAPSULATION, sec, nsec, c[0], x1, c[1], x2, c[2], force)
+
+
+class CommandWriter:
+    """``valve_command`` / ``applied_current`` as bytes: ``pack(stamp_ns, current)``."""
+
+    __slots__ = ('_pack', '_c')
+
+    def __init__(self, joint: str) -> None:
+        w = JointStateCdr([joint], 0, 0, 1)
+        self._pack = w._struct.pack  # noqa: SLF001
+        self._c = w._consts  # noqa: SLF001
+
+    def pack(self, stamp_ns: int, current: float) -> bytes:
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        return self._pack(_ENCAPSULATION, sec, nsec, self._c[0], current)
+
+
+class SignalsWriter:
+    """``controller_state`` / ``sim/ground_truth`` as bytes: ``pack(stamp_ns, values)``
+    (``make_signals``'s message: the names, the values in ``position``)."""
+
+    __slots__ = ('_pack', '_c', 'n')
+
+    def __init__(self, names: tuple[tuple[str, str], ...]) -> None:
+        self.n = len(names)
+        w = JointStateCdr([n for n, _ in names], self.n, 0, 0)
+        self._pack = w._struct.pack  # noqa: SLF001
+        self._c = w._consts  # noqa: SLF001
+
+    def pack(self, stamp_ns: int, values: Sequence[float]) -> bytes:
+        if len(values) != self.n:
+            msg = f'{self.n} signals expected, got {len(values)}'
+            raise ContractError(msg)
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        c = self._c
+        return self._pack(_ENCAPSULATION, sec, nsec, c[0], *values, c[1])
+
+
+_ENCAPSULATION = b'\x00\x01\x00\x00'  #: CDR little-endian, no options
+_CLOCK_CDR = _struct.Struct('<4siI')
+
+
+def clock_cdr(stamp_ns: int) -> bytes:
+    """``rosgraph_msgs/Clock`` at ``stamp_ns`` as bytes (``/clock``, lockstep)."""
+    sec, nsec = divmod(stamp_ns, 1_000_000_000)
+    return _CLOCK_CDR.pack(_ENCAPSULATION, sec, nsec)
 
 
 def markdown_table() -> str:

@@ -170,15 +170,18 @@ class PlantNode(Node):
             C.APPLIED_CURRENT.type, C.APPLIED_CURRENT.name, C.APPLIED_CURRENT.qos())
         if self.lockstep:
             self._own_clock()
+        # raw: the contract's CDR reader takes the command (no Python message built), and
+        # the 1 kHz publications below go out as bytes from precompiled writers
         self.sub_cmd = self.create_subscription(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
-                                                self._on_command, C.VALVE_COMMAND.qos())
+                                                self._on_command, C.VALVE_COMMAND.qos(),
+                                                raw=True)
         self.sub_estop = self.create_subscription(C.ESTOP.type, C.ESTOP.name, self._on_estop,
                                                   C.ESTOP.qos())
         self.srv_reset = self.create_service(C.ESTOP_RESET.type, C.ESTOP_RESET.name,
                                              self._on_estop_reset)
-        self._state_msg = C.JointState()
-        self._truth_msg = C.JointState()
-        self._applied_msg = C.JointState()
+        self._state_w = C.StateWriter(self.joint)
+        self._truth_w = C.SignalsWriter(C.GROUND_TRUTH_SIGNALS)
+        self._applied_w = C.CommandWriter(self.joint)
         self._clock_msg = C.Clock()
 
         # run state
@@ -353,18 +356,17 @@ class PlantNode(Node):
         """Sample k: ``joint_states`` first (the loop's critical path), then ``/clock``
         (lockstep) and ``sim/ground_truth`` (when the driver knows the truth)."""
         stamp = self.epoch_ns + k * self.dt_ns
-        C.make_state(stamp, self.joint, r.x1, r.x2, C.force_from_pressure(self.area, r.x3),
-                     self._state_msg)
+        data = self._state_w.pack(stamp, r.x1, r.x2, C.force_from_pressure(self.area, r.x3))
         self._pub_ns[k & 1023] = time.monotonic_ns()
-        self.pub_state.publish(self._state_msg)
+        self.pub_state.publish(data)
         self.published += 1
         if self.pub_clock is not None:
-            self._clock_msg.clock = self._state_msg.header.stamp
-            self.pub_clock.publish(self._clock_msg)
+            self.pub_clock.publish(C.clock_cdr(stamp))
+            t = self._clock_msg.clock
+            t.sec, t.nanosec = divmod(stamp, 1_000_000_000)
             self._set_clock(self._clock_msg)
         if r.truth is not None:
-            C.make_signals(stamp, C.GROUND_TRUTH_SIGNALS, list(r.truth), self._truth_msg)
-            self.pub_truth.publish(self._truth_msg)
+            self.pub_truth.publish(self._truth_w.pack(stamp, r.truth))
 
     def _publish_next(self) -> None:
         """Read sample ``k + 1`` from the driver, publish it and make it the current one (a
@@ -408,9 +410,8 @@ class PlantNode(Node):
         except DriverError as exc:
             self._fault('write', exc)
             self.applied = 0.0
-        C.make_command(self.epoch_ns + self.k * self.dt_ns, self.joint, self.applied,
-                       self._applied_msg, C.APPLIED_CURRENT)
-        self.pub_applied.publish(self._applied_msg)
+        self.pub_applied.publish(self._applied_w.pack(self.epoch_ns + self.k * self.dt_ns,
+                                                      self.applied))
         if sl.flags in ('position_limit', 'velocity_limit') and self.throttle('t7'):
             self.get_logger().warning(f'{sl.flags.replace("_", " ")}: refused {u:.6g} A at '
                                       f'x1 = {r.x1:.6g} m, x2 = {r.x2:.6g} m/s')
@@ -482,10 +483,10 @@ class PlantNode(Node):
                                       f'{self.safety.counters.as_dict()["rejected_total"]} '
                                       f'rejected so far, {n} of this kind): {text}')
 
-    def _on_command(self, msg: Any) -> None:
+    def _on_command(self, data: bytes) -> None:
         now = time.monotonic_ns()
         try:
-            stamp, u = C.read_command(msg, self.joint)
+            stamp, u = C.read_command_cdr(data, self.joint)
         except C.ContractError as exc:
             self._reject('malformed', str(exc))
             return
