@@ -479,9 +479,10 @@ _LOOP_NODES = ('eha_sim', 'eha_controller', 'eha_reference')
 
 
 def measure_realtime(duration: float, record: bool, tmp: Path,
-                     one_process: bool = False) -> dict[str, Any]:
+                     one_process: bool = False, priority: int = 0) -> dict[str, Any]:
     args = ['--mode', 'realtime', '--duration', f'{duration:g}']
     args += ['--one-process'] if one_process else []
+    args += ['--realtime-priority', str(priority)] if priority else []
     bag = tmp / f'bag_{time.monotonic_ns()}'
     args += ['--bag', str(bag)] if record else ['--no-record']
     rc, res, recv, err = run_bringup(args, _free_domain())
@@ -510,6 +511,9 @@ def measure_realtime(duration: float, record: bool, tmp: Path,
         'cpu_percent_total': _r(sum(loop), 1) if all(v is not None for v in loop) else None,
         'recorder': record,
         'one_process': one_process,
+        'realtime_priority': res.get('realtime_priority', 0),
+        #: the priority the sim's process runs at (0: normal; the node warns if refused)
+        'sim_realtime_priority_applied': res.get('sim_realtime_priority_applied'),
     }
     _phase_health(out, res, err)
     return out
@@ -582,7 +586,9 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
 
 
 _PHASES = ('pure', 'executors', 'realtime', 'realtime_recorder', 'realtime_one_process',
-           'lockstep', 'lockstep_one_process')
+           'realtime_fifo', 'lockstep', 'lockstep_one_process')
+#: ``realtime_fifo``: the SCHED_FIFO priority of the plant and controller processes
+FIFO_PRIORITY = 50
 _ROS_PHASES = _PHASES[1:]
 
 
@@ -623,6 +629,10 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         _err(f'realtime, one process (eha_composed), no recorder: {opts.duration:g} s')
         r['realtime_one_process'] = measure_realtime(opts.duration, False, tmp,
                                                      one_process=True)
+    if 'realtime_fifo' not in skip:
+        _err(f'realtime, three processes, SCHED_FIFO {FIFO_PRIORITY}: {opts.duration:g} s')
+        r['realtime_fifo'] = measure_realtime(opts.duration, False, tmp,
+                                              priority=FIFO_PRIORITY)
     if 'lockstep' not in skip:
         _err(f'lockstep: {opts.duration:g} simulated s')
         ls = measure_lockstep(opts.duration)

@@ -82,7 +82,8 @@ def ros_arg(node: str, name: str, value: Any) -> list[str]:
 def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, duration: float,
                   summary_file: Path, monitors: int = 1, record: Path | None = None,
                   params_file: Path | None = None, plant: str = 'sim',
-                  device_port: int = 47800, one_process: bool = False) -> list[ProcessSpec]:
+                  device_port: int = 47800, one_process: bool = False,
+                  realtime_priority: int = 0) -> list[ProcessSpec]:
     """The node processes; ``overrides`` are the values given on the command line.
 
     ``plant='emulator'``: the plant side is the UDP driver node (named ``eha_sim``, so the
@@ -106,6 +107,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     watchers = monitors + sum(s.subscribes_ground_truth for s in specs)
     for s in specs:
         s.ros_args += ros_arg(s.name, 'use_sim_time', lockstep)
+        if realtime_priority and s.name in ('eha_sim', 'eha_controller'):
+            s.ros_args += ros_arg(s.name, 'realtime_priority', realtime_priority)
         for name, value in sorted(overrides.get(s.name, {}).items()):
             s.ros_args += ros_arg(s.name, name, value)
     # --- eha_recorder (issue 4, eha_control.recording): one more process; the sim waits
@@ -349,6 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help='run the sim, controller and reference nodes in one process with one '
                     'executor (eha_composed: intra-process delivery, less CPU per sample; '
                     'simulated plant only)')
+    ap.add_argument('--realtime-priority', type=int, default=0, metavar='P',
+                    help='realtime mode: SCHED_FIFO priority P (1-98) for the plant and '
+                    'controller processes (their realtime_priority parameter; needs '
+                    'CAP_SYS_NICE, else they warn and run normally); default 0: off')
     ap.add_argument('--timeout', type=float, metavar='S', help='give up after S wall seconds '
                     '(default: realtime duration + 60, lockstep 30 + 10 x duration)')
     ap.add_argument('--log-dir', metavar='DIR', help='keep node logs here (default: a '
@@ -432,6 +439,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         print('eha run: eha_sim.rate_hz and eha_controller.rate_hz differ', file=err)
         return 2
     lockstep = opts.mode == 'lockstep'
+    if not 0 <= opts.realtime_priority <= 98:
+        print(f'eha run: --realtime-priority must be in [0, 98], got {opts.realtime_priority}',
+              file=err)
+        return 2
     if opts.one_process and opts.plant != 'sim':
         print(f'eha run: --one-process runs the simulated plant only (not --plant {opts.plant}):'
               ' a hardware driver keeps its own process', file=err)
@@ -461,7 +472,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     specs = process_specs(overrides, lockstep=lockstep, duration=opts.duration,
                           summary_file=summary_file, record=bag, params_file=params_file,
                           plant=opts.plant, device_port=_free_udp_port(),
-                          one_process=opts.one_process)
+                          one_process=opts.one_process,
+                          realtime_priority=0 if lockstep else opts.realtime_priority)
     timeout = opts.timeout or (opts.duration + 60.0 if not lockstep
                                else 30.0 + 10.0 * opts.duration)
     print(f'eha run: {opts.mode}, plant {opts.plant}'
@@ -589,6 +601,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                    'seed': sim_v['seed'], 'wall_s': wall})
     result['mode'] = opts.mode
     result['one_process'] = opts.one_process
+    result['realtime_priority'] = 0 if lockstep else opts.realtime_priority
     result['status'] = status
     # CPU of each node process while samples flowed (from /proc), % of one core
     result['cpu_percent'] = {
@@ -652,6 +665,7 @@ def _metrics(monitor: Monitor, values: dict[str, dict[str, Any]], duration: floa
                 'missed_samples', 'late_commands'):
         out[key] = summary.get(key)
     out['sim_samples'] = summary.get('samples')
+    out['sim_realtime_priority_applied'] = summary.get('realtime_priority_applied')
     return out
 
 

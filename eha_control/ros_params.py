@@ -16,6 +16,7 @@ code 2.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import os
@@ -29,7 +30,9 @@ from eha_control import params as P
 
 __all__ = [
     'ConfigError',
+    'apply_realtime_priority',
     'Extra',
+    'REALTIME_PRIORITY',
     'Throttle',
     'declare_extras',
     'declare_schema',
@@ -60,6 +63,45 @@ class Extra:
     lo: float | None = None
     hi: float | None = None
     read_only: bool = True
+
+
+#: node-local on the loop's nodes (plant and controller): SCHED_FIFO for the whole process
+REALTIME_PRIORITY = Extra(
+    'realtime_priority', 0, 'realtime mode: run every thread of this process (executor and '
+    'DDS) under SCHED_FIFO at this priority (1-98, as ros2_control_node\'s thread_priority); '
+    '0: normal scheduling.  Needs CAP_SYS_NICE or an rtprio limit; if refused the node warns '
+    'and runs on.  Ignored in lockstep', 0, 98)
+
+
+def apply_realtime_priority(nodes: Sequence[Any], logger: Any) -> int:
+    """SCHED_FIFO at the largest ``realtime_priority`` of ``nodes`` for every thread of this
+    process (called once the executor exists, so its threads and the DDS ones are there);
+    the priority applied, or 0 (none asked, lockstep, or refused: warned)."""
+    prio = 0
+    for n in nodes:
+        if n.has_parameter(REALTIME_PRIORITY.name) and not n.get_parameter('use_sim_time').value:
+            prio = max(prio, int(n.get_parameter(REALTIME_PRIORITY.name).value))
+    if prio <= 0:
+        return 0
+    tids = sorted(int(t) for t in os.listdir('/proc/self/task')) if os.path.isdir(
+        '/proc/self/task') else [0]
+    param = os.sched_param(prio)
+    try:
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except ProcessLookupError:  # a thread that ended meanwhile
+                continue
+    except (OSError, AttributeError) as exc:
+        for tid in tids:  # all or nothing: a half-FIFO process would be worse than none
+            with contextlib.suppress(OSError, AttributeError):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        logger.warning(f'realtime_priority {prio}: SCHED_FIFO refused ({exc}); running with '
+                       'normal scheduling (grant CAP_SYS_NICE or an rtprio limit in '
+                       '/etc/security/limits.conf)')
+        return 0
+    logger.info(f'realtime_priority: {len(tids)} threads under SCHED_FIFO {prio}')
+    return prio
 
 
 class Throttle:
@@ -296,6 +338,9 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
+        applied = apply_realtime_priority(nodes, nodes[-1].get_logger())
+        for node in nodes:
+            node.realtime_priority_applied = applied
         if os.environ.get('EHA_GC_FREEZE', '1') != '0':
             # everything built so far (modules, node, messages) moves to the permanent
             # generation: a full collection at 1 kHz then scans only what the loop creates,

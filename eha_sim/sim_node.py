@@ -55,9 +55,9 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from eha_control import params as P
-from eha_control.ros_params import (ConfigError, Extra, Throttle, declare_extras,
-                                    declare_schema, diagnostic_array, guard_live_changes,
-                                    run_node)
+from eha_control.ros_params import (REALTIME_PRIORITY, ConfigError, Extra, Throttle,
+                                    declare_extras, declare_schema, diagnostic_array,
+                                    guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 from eha_sim.driver import Driver, DriverError, Reading, SimDriver
 from eha_sim.safety import SAFETY_PARAMS, SafetyConfig, SafetyLayer
@@ -75,7 +75,7 @@ EXTRAS = (
 )
 #: the safety layer's parameters (every plant node: sim and drivers; eha_sim.safety)
 SAFETY_EXTRAS = tuple(Extra(n, d, desc, lo, hi) for n, d, desc, lo, hi in SAFETY_PARAMS)
-EXTRAS = EXTRAS + SAFETY_EXTRAS
+EXTRAS = EXTRAS + SAFETY_EXTRAS + (REALTIME_PRIORITY,)
 _HANDSHAKE_PERIOD_S = 0.1
 _SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
 
@@ -567,6 +567,7 @@ class PlantNode(Node):
             'max_tick_lateness_s': self.max_lateness_ns * 1e-9,
             'unpublished_samples': self.fault_samples,  # failed reads
             'applied_current': self.applied,
+            'realtime_priority_applied': getattr(self, 'realtime_priority_applied', 0),
             **self.safety.status(),
         }
 

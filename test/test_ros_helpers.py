@@ -110,6 +110,26 @@ def test_process_specs(tmp_path):
     assert 'eha_sim:duration:=2.0' in sim and 'eha_sim:wait_for_subscribers:=1' in sim
 
 
+def test_process_specs_one_process_and_priority(tmp_path):
+    specs = process_specs({'eha_controller': {'K1': 150.0}, 'eha_sim': {'seed': 4}},
+                          lockstep=False, duration=2.0, summary_file=tmp_path / 's.json',
+                          one_process=True, realtime_priority=30)
+    assert [s.name for s in specs] == ['eha_composed']
+    args = ' '.join(specs[0].command(tmp_path / 'p.yaml'))
+    for text in ('eha_controller:K1:=150.0', 'eha_sim:seed:=4', 'eha_sim:duration:=2.0',
+                 'eha_reference:use_sim_time:=false', 'eha_sim:realtime_priority:=30',
+                 'eha_controller:realtime_priority:=30'):
+        assert text in args, text
+    assert 'eha_reference:realtime_priority' not in args  # not a parameter of that node
+    with_rec = process_specs({}, lockstep=False, duration=1.0, summary_file=tmp_path / 's',
+                             one_process=True, record=tmp_path / 'bag',
+                             params_file=tmp_path / 'p.yaml')
+    assert [s.name for s in with_rec] == ['eha_composed', 'eha_recorder']
+    with pytest.raises(ValueError, match='one_process needs the simulated plant'):
+        process_specs({}, lockstep=False, duration=1.0, summary_file=tmp_path / 's',
+                      one_process=True, plant='emulator')
+
+
 def test_domain_and_throttle():
     assert 1 <= choose_domain_id() <= 100
     th = Throttle(10.0)
