@@ -162,13 +162,18 @@ def render() -> str:
         'eha run --mode lockstep --duration 2 --seed 1 --json    # deterministic, = eha sim',
         'eha run --mode realtime --case 2 --duration 10          # wall-clock 1 kHz',
         'eha run --params my.yaml --set eha_controller.K1=150.0  # any parameter, validated',
+        'eha run --one-process --mode lockstep --duration 10     # the three nodes in one process',
+        'eha run --realtime-priority 50 --duration 10            # plant + controller SCHED_FIFO',
         '```',
         '',
         '`eha run` picks a free ROS_DOMAIN_ID unless one is set and limits discovery to this '
         'host unless ROS_AUTOMATIC_DISCOVERY_RANGE is set.  `--json` prints the metrics of '
         '`eha sim --json` plus `rate_hz` (state samples per second of wall time), '
         '`lost_commands`, `rtt_p50_s`, `rtt_p99_s` (state publish to command receipt, '
-        'measured in the sim) and `cpu_percent` per node.  Exit code 0: run complete, every '
+        'measured in the sim) and `cpu_percent` per node.  `--one-process` starts '
+        '`eha_composed` instead of the three node processes (see Nodes); '
+        '`--realtime-priority P` sets the `realtime_priority` parameter of the plant and '
+        'the controller (SCHED_FIFO; realtime mode only).  Exit code 0: run complete, every '
         'node exited 0; 1: a node failed or the run did not complete; 2: bad parameters; 130: '
         'interrupted.',
         '',
@@ -183,9 +188,14 @@ def render() -> str:
         'ros2 run eha_joint eha_sim_node        --ros-args --params-file config/eha.yaml',
         'ros2 run eha_joint eha_controller_node --ros-args --params-file config/eha.yaml',
         'ros2 run eha_joint eha_reference_node  --ros-args --params-file config/eha.yaml',
+        '',
+        '# or all three in one process, one executor',
+        'eha_composed --ros-args --params-file config/eha.yaml',
+        'ros2 run eha_joint eha_composed --ros-args --params-file config/eha.yaml',
         '```',
         '',
-        'Lockstep: add `-p use_sim_time:=true` to all three.  The sim runs until it is shut '
+        'Lockstep: add `-p use_sim_time:=true` to all three (to `eha_composed` once).  The '
+        'sim runs until it is shut '
         'down unless `-p eha_sim:duration:=S` is given; `-p eha_sim:summary_file:=F` writes '
         'its loop statistics (rate, lost commands, RTT percentiles) as JSON, which it also '
         'publishes on `/diagnostics` once a second.',
