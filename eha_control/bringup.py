@@ -342,6 +342,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--duration', type=float, default=5.0, metavar='S',
                     help='simulated seconds (default 5)')
     ap.add_argument('--seed', type=int, help='sensor noise seed (eha_sim.seed)')
+    ap.add_argument('--delay', type=int, metavar='N', help='samples of command delay: sets '
+                    'eha_sim.command_delay and eha_controller.delay_comp to N together (the '
+                    "command for sample k acts from t_{k+N}: N periods to arrive); default: "
+                    "the params file's")
     ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                     help='override a parameter (repeatable), e.g. eha_controller.K1=100.0')
     ap.add_argument('--json', action='store_true', help='print the metrics as JSON on stdout')
@@ -423,6 +427,14 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
             sets.insert(0, f'eha_sim.load_case={opts.case}')
         if opts.seed is not None:
             sets.insert(0, f'eha_sim.seed={opts.seed}')
+        if opts.delay is not None:
+            spec = P.SCHEMA['eha_sim']['command_delay']
+            if not spec.lo <= opts.delay <= spec.hi:
+                print(f'eha run: --delay must be an {spec.range_text()} (samples), got {opts.delay}',
+                      file=err)
+                return 2
+            sets[:0] = [f'eha_sim.command_delay={opts.delay}',
+                        f'eha_controller.delay_comp={opts.delay}']
         for s in sets:
             P.parse_override(s, values)
             key = s.split('=', 1)[0]
@@ -439,6 +451,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         print('eha run: eha_sim.rate_hz and eha_controller.rate_hz differ', file=err)
         return 2
     lockstep = opts.mode == 'lockstep'
+    if values['eha_sim']['command_delay'] != values['eha_controller']['delay_comp']:
+        print(f"eha run: warning: eha_sim.command_delay = {values['eha_sim']['command_delay']} "
+              f"but eha_controller.delay_comp = {values['eha_controller']['delay_comp']}: the "
+              'controller compensates a different delay than the plant applies', file=err)
     if not 0 <= opts.realtime_priority <= 98:
         print(f'eha run: --realtime-priority must be in [0, 98], got {opts.realtime_priority}',
               file=err)
@@ -596,7 +612,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     result = _metrics(monitor, values, opts.duration, rate, summary_file)
     # the run's identity, as `eha sim --json` prints it (rate_hz above is the measured one)
     sim_v, ctrl_v = values['eha_sim'], values['eha_controller']
-    result.update({'params': str(params_file), 'case': sim_v['load_case'], 'delay': 1,
+    result.update({'params': str(params_file), 'case': sim_v['load_case'],
+                   'delay': sim_v['command_delay'],
                    'noise': sim_v['noise'], 'observer': ctrl_v['observer'],
                    'seed': sim_v['seed'], 'wall_s': wall})
     result['mode'] = opts.mode

@@ -71,12 +71,10 @@ class LoadObserver:
 
         On the first sample z is set so that mL_hat starts at ``mL0`` whatever the state.
         """
-        k, b, a_, d, m, ka, mu = self._zd
+        ka, mu = self.gains.Ka, self.gains.mu
         if not self._primed:
             self.z = self.mL0 + ka * x1 * x2**mu
             self._primed = True
         mL_hat = self.z - ka * x1 * x2**mu  # estimate(x1, x2), written in
-        # z_dot(x1, x2, x3, mL_hat), written in (the same operations in the same order)
-        force = -k * x1 - b * x2 + a_ * x3 - mL_hat * math.sin(d * x1)
-        self.z += dt * (ka * x2 ** (mu + 1) + mu * ka * x2 ** (mu - 1) * x1 / m * force)
+        self.z += dt * self.z_dot(x1, x2, x3, mL_hat)
         return mL_hat

@@ -140,6 +140,11 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'velocity_noise_std': _nonneg(0.0, 'velocity noise sigma', 'm/s'),
         'max_step': _f(1.0e-4, 'largest plant integration step', 's', 0.0, 1.0e-3, lo_open=True),
         'i_max': _pos(0.05, 'valve current limit applied by the plant', 'A'),
+        'command_delay': Spec(int, 1, 'samples from a joint_states sample to the interval '
+                              'its valve_command is applied over: the command computed from '
+                              'sample k acts from t_{k+d}, so it has d sample periods to '
+                              "arrive (set the controller's delay_comp to the same d)", '',
+                              1, 10, read_only=True),
     },
     'eha_controller': {
         **_SHARED,

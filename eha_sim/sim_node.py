@@ -13,19 +13,23 @@ exits for a device fault.  ``SimNode`` is ``PlantNode`` over ``SimDriver`` (the 
 
 The sim is a thin wrapper over ``eha_sim.plant.Plant``.  Sample k (state at t_k = epoch + k dt) is
 published on ``joint_states`` (and the noise-free ``sim/ground_truth``) at t_k; the command the
-controller computes from it (``valve_command`` stamped t_k) is applied over [t_{k+1}, t_{k+2})
-(zero-order hold, one sample of delay) — exactly ``eha_control.offline.simulate(..., delay=1)``.
+controller computes from it (``valve_command`` stamped t_k) is applied over [t_{k+d}, t_{k+d+1})
+(zero-order hold, d = ``command_delay`` samples of delay, default 1) — exactly
+``eha_control.offline.simulate(..., delay=d)``.  d is the command's deadline in sample periods:
+at 1 kHz over DDS a one-period deadline is missed whenever the round trip takes more than
+1 ms; ``command_delay: 2`` with the controller's ``delay_comp: 2`` doubles it for the same
+tracking (``eha sim --delay 2``).
 
 Modes (``use_sim_time``):
 
 * realtime (``use_sim_time: false``): a wall-clock timer at ``rate_hz``.  At tick k the sim
-  publishes the precomputed sample k, latches the newest command (it should be the one for
-  sample k-1; if not it is a *lost command* and the newest command received so far is
+  publishes the precomputed sample k, latches the command for sample k-d (if it is not there
+  it is a *lost command* and the newest command received so far for an earlier sample is
   held), integrates over [t_k, t_{k+1}) and measures sample k+1.  A tick that comes late by
   whole periods integrates through the missed samples without publishing them
-  (``missed_samples``).
+  (``missed_samples``; a sample never published has no command to lose).
 * lockstep (``use_sim_time: true``): the sim owns ``/clock`` (one tick per sample) and
-  advances over [t_k, t_{k+1}) only once the command for sample k-1 has arrived, so a run is
+  advances over [t_k, t_{k+1}) only once the command for sample k-d has arrived, so a run is
   deterministic and goes as fast as the middleware allows.  Start-up handshake: sample 0
   (and its ``/clock``) is re-published every 0.1 s until its command comes back, so late
   discovery cannot lose the first messages.
@@ -154,6 +158,12 @@ class PlantNode(Node):
         self.dt_ns = round(1e9 / v['rate_hz'])
         self.dt_s = 1.0 / v['rate_hz']
         self.max_age_samples = max(1, round(x['max_command_age'] * 1e9 / self.dt_ns))
+        #: the command computed from sample k acts over [t_{k+d}, t_{k+d+1})
+        self.delay = int(v['command_delay'])
+        if self.max_age_samples < self.delay:
+            msg = (f'{node_name}.max_command_age = {x["max_command_age"]!r} s is shorter than '
+                   f'command_delay = {self.delay} samples: every command would be stale')
+            raise ConfigError(msg)
         duration = self.extra['duration']
         self.n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
         guard_live_changes(self, SECTION, self._apply)
@@ -195,8 +205,13 @@ class PlantNode(Node):
         self.max_lateness_ns = 0
         self.fault_samples = 0  #: samples not published because the driver failed
         self.driver_open = False
-        self._cmds: dict[int, float] = {}  #: lockstep: received commands by sample index
-        self._latest: tuple[int, float] | None = None  #: realtime: newest (index, current)
+        #: received commands by sample index, until their interval (both modes)
+        self._cmds: dict[int, float] = {}
+        #: realtime: the newest command already due (index, current): held when one is lost
+        self._latest: tuple[int, float] | None = None
+        #: sample k was published (k % 1024): a command for a sample that never went out
+        #: (a skipped tick, a failed read) cannot be lost, the sample is counted instead
+        self._sent = bytearray(1024)
         self._pub_ns = array('q', bytes(8 * 1024))  #: monotonic publish time by k % 1024
         self.rtt = RttHistogram()
         self.lost_commands = 0
@@ -358,6 +373,7 @@ class PlantNode(Node):
         stamp = self.epoch_ns + k * self.dt_ns
         data = self._state_w.pack(stamp, r.x1, r.x2, C.force_from_pressure(self.area, r.x3))
         self._pub_ns[k & 1023] = time.monotonic_ns()
+        self._sent[k & 1023] = 1
         self.pub_state.publish(data)
         self.published += 1
         if self.pub_clock is not None:
@@ -377,6 +393,7 @@ class PlantNode(Node):
             self._r_pub = r
             self._publish(k, r)
         else:
+            self._sent[k & 1023] = 0
             self.fault_samples += 1
         self.k = k
         now = time.monotonic_ns()
@@ -434,8 +451,12 @@ class PlantNode(Node):
             self.max_lateness_ns = late
         if late > self.dt_ns // 2:  # (late by whole periods also skips samples: missed)
             self.deadline_misses += 1
-        while due > self.k + 1:  # late by whole periods: sample k + 1 is never published
+        last = self.n_samples - 1 if self.n_samples else -1
+        # late by whole periods: sample k + 1 is never published (but the run's last one is,
+        # late, so that a run ends at its planned sample)
+        while due > self.k + 1 and self.k + 1 != last:
             self.k += 1
+            self._sent[self.k & 1023] = 0
             self.missed_samples += 1
             self._latch_and_integrate()
             if self.throttle('t3'):
@@ -445,30 +466,39 @@ class PlantNode(Node):
             self._latch_and_integrate()
 
     def _latch_and_integrate(self) -> None:
-        """Realtime, right after sample k: hold the command for k - 1 over [t_k, t_k+1)."""
+        """Realtime, right after sample k: hold the command for k - d over [t_k, t_k+1)."""
         self._latch(self.k)
         self._integrate(self._held)
 
     def _latch(self, k: int) -> None:
-        """Realtime: the command for sample k - 1 should be the newest one received.
+        """Realtime: the command for sample k - d acts over [t_k, t_k+1).
 
         If it is not there, that is a lost command and the newest command received so far
-        is held (zero-order hold of the latest command: a late one is used from the next
-        interval on rather than never)."""
-        if k == 0:
+        for an earlier sample is held (zero-order hold of the latest command: a late one is
+        used from the next interval on rather than never).  Before sample d: 0 A."""
+        j = k - self.delay
+        if j < 0:
             self._held = 0.0
             return
+        cmds = self._cmds
+        if cmds:
+            due = [i for i in cmds if i <= j]
+            if due:
+                i = max(due)
+                self._latest = (i, cmds[i])
+                for old in due:
+                    del cmds[old]
         latest = self._latest
-        if latest is not None and latest[0] == k - 1:
+        if latest is not None and latest[0] == j:
             self._held = latest[1]
             return
         if latest is not None:
             self._held = latest[1]
-        if self.closed_at is not None:
+        if self.closed_at is not None and self._sent[j & 1023] and j >= self.closed_at:
             self.lost_commands += 1
             if self.throttle('t4'):
                 self.get_logger().warning(
-                    f'no command for sample {k - 1} at t_{k}: holding {self._held:.6g} A '
+                    f'no command for sample {j} at t_{k}: holding {self._held:.6g} A '
                     f'(from sample {latest[0] if latest else "-"}; '
                     f'{self.lost_commands} lost)')
 
@@ -510,7 +540,7 @@ class PlantNode(Node):
         if not self.lockstep and self.safety.command_received(now) and self.throttle('wd2'):
             self.get_logger().info(f'valve_command resumed (sample {j}): watchdog cleared '
                                    f'({self.safety.counters.watchdog_trips} trips so far)')
-        if self.lockstep and (j in self._cmds or j < self.k - 1):
+        if self.lockstep and (j in self._cmds or j < self.k - self.delay):
             return  # a reply to a re-published (handshake) sample
         if self.k - j < 1024:
             self.rtt.add(now - self._pub_ns[j & 1023])
@@ -525,16 +555,18 @@ class PlantNode(Node):
                 self._t_first_ns = time.monotonic_ns()
             self._advance_lockstep()
         else:
-            if j < self.k - 1:
+            if j < self.k - self.delay:  # its interval has begun: used from the next one
                 self.late_commands += 1
-            if self._latest is None or j > self._latest[0]:
-                self._latest = (j, u)
+                if self._latest is None or j > self._latest[0]:
+                    self._latest = (j, u)
+            elif j not in self._cmds:
+                self._cmds[j] = u
 
     def _advance_lockstep(self) -> None:
         if self.handshake:
             return
         while not self.done and not self.finished:
-            need = self.k - 1
+            need = self.k - self.delay
             if need >= 0:
                 u = self._cmds.pop(need, None)
                 if u is None:

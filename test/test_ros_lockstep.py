@@ -27,15 +27,17 @@ def test_the_test_configuration_is_stable_offline():
     assert r.metrics['rms_e1_m'] < 3e-3
 
 
-@pytest.mark.parametrize('extra,atol', [((), 1e-9), (('eha_controller.lead_s=0.0005',), 1e-7)],
-                         ids=['on-grid', 'off-grid-lead'])
+@pytest.mark.parametrize('extra,atol', [
+    ((), 1e-9), (('eha_controller.lead_s=0.0005',), 1e-7),
+    (('eha_sim.command_delay=2', 'eha_controller.delay_comp=2', 'eha_sim.k=2000.0',
+      'eha_controller.k=2000.0'), 1e-9)], ids=['on-grid', 'off-grid-lead', 'delay-2'])
 def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol, domain):
     # on the grid the wire carries the offline reference values: equal to 1e-9 m (in fact to
     # rounding).  An off-grid lead makes the controller extrapolate the grid point before the
     # needed time (Taylor, 3rd order, ~1e-12 m of reference error) where offline evaluates
     # the profile exactly; the closed loop carries that to ~2e-8 m over a second.
     values = params_with(SETS + extra)
-    ref = offline.simulate(values, DURATION, delay=1)
+    ref = offline.simulate(values, DURATION, delay=values['eha_sim']['command_delay'])
     n = len(ref.t)
     pf = write_params(tmp_path / 'p.yaml', values)
     sim_args = ['-p', f'duration:={DURATION}', '-p', 'wait_for_subscribers:=1',

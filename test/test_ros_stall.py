@@ -1,0 +1,59 @@
+"""A stalled plant process (SIGSTOP for 150 ms, as a VM or a hardware driver can stall):
+the sim integrates through the periods it missed without publishing them, counts them as
+``missed_samples`` and not as lost commands (a sample never published has no command to
+lose), trips its watchdog, and the loop runs on to a complete, stable run.  Real node
+processes in real time; the numbers are the sim's own summary."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+
+from ros_util import (MODULES, STABLE_SETS, Listener, domain, params_with,  # noqa: F401
+                      start_nodes, stop_all, write_params)
+
+pytest.importorskip('rclpy')
+
+from eha_msgs_py import contract as C  # noqa: E402
+
+STALL_S = 0.15
+
+
+def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
+    # two samples of command delay: the loop itself loses (almost) nothing here, so what the
+    # summary counts is the stall
+    values = params_with(STABLE_SETS + ('eha_sim.command_delay=2',
+                                        'eha_controller.delay_comp=2'))
+    pf = write_params(tmp_path / 'p.yaml', values)
+    summary = tmp_path / 'summary.json'
+    sim_args = ['-p', 'duration:=2.5', '-p', 'wait_for_subscribers:=1',
+                '-p', f'summary_file:={summary}']
+    with Listener(domain, [C.GROUND_TRUTH]) as lis:
+        procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=False,
+                            extra={'eha_sim': sim_args})
+        try:
+            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 800, timeout=60.0)
+            sim = procs['eha_sim'].proc
+            os.kill(sim.pid, signal.SIGSTOP)
+            time.sleep(STALL_S)
+            os.kill(sim.pid, signal.SIGCONT)
+            end = time.monotonic() + 30.0
+            while time.monotonic() < end and not summary.exists():
+                time.sleep(0.1)
+            truth = list(lis.messages.get(C.GROUND_TRUTH.name, []))
+        finally:
+            codes = stop_all(procs)
+    assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
+    s = json.loads(summary.read_text())
+    assert s['done'] and s['missed_samples'] >= 0.6 * STALL_S * 1000, s
+    # before the fix every missed sample was also a "lost command"
+    assert s['lost_commands'] < 0.25 * s['missed_samples'], s
+    assert s['watchdog_trips'] >= 1, s
+    # the published samples are the planned ones minus the missed ones
+    assert s['samples'] == 2501 - s['missed_samples'], s
+    x1 = [m.position[0] for m in truth]
+    assert max(abs(v) for v in x1) < 0.05, 'the loop stayed within the stroke'
