@@ -19,13 +19,21 @@ Phases (one invocation, every child process ended before it returns):
 * ``realtime_one_process``: the ``realtime`` phase with ``eha run --one-process`` (the three
   nodes in one ``eha_composed`` process, one executor); ``cpu_percent_total`` is that
   process's CPU;
+* ``realtime_fifo``: the ``realtime`` phase with ``--realtime-priority 50`` (SCHED_FIFO for the
+  plant and controller processes; ``sim_realtime_priority_applied`` says whether the OS
+  allowed it);
+* ``realtime_delay2`` and ``realtime_delay2_fifo``: the ``realtime`` phase with ``--delay 2``
+  (``command_delay`` and ``delay_comp`` 2: two periods for each command to arrive), without
+  and with SCHED_FIFO 50;
+* ``realtime_comparison``: rate, lost commands, RTT, CPU and RMS e1 of every realtime phase
+  side by side;
 * ``lockstep`` and ``lockstep_one_process``: ``eha run --mode lockstep`` samples per second,
   three processes and one (``lockstep_samples_per_s``, ``..._one_process``).  Both include
   ``eha run``'s monitor, a fourth process that receives two topics per sample.
 
 ``--runs N`` repeats every phase N times and reports the median of every number (the
-per-run values under ``runs``).  ``--duration`` bounds each realtime phase (default 5 s);
-the whole default bench takes about a minute.  Progress goes to stderr.
+per-run values under ``per_run``).  ``--duration`` bounds each realtime phase (default 5 s);
+the whole default bench takes about 100 s.  Progress goes to stderr.
 
 ROS_DOMAIN_ID: a free one of 70-89 per phase (``EHA_BENCH_DOMAINS=lo-hi`` to change).
 """
@@ -478,9 +486,10 @@ def run_bringup(args: list[str], domain: int) -> tuple[int, dict[str, Any], list
 _LOOP_NODES = ('eha_sim', 'eha_controller', 'eha_reference')
 
 
-def measure_realtime(duration: float, record: bool, tmp: Path,
-                     one_process: bool = False, priority: int = 0) -> dict[str, Any]:
+def measure_realtime(duration: float, record: bool, tmp: Path, one_process: bool = False,
+                     priority: int = 0, delay: int | None = None) -> dict[str, Any]:
     args = ['--mode', 'realtime', '--duration', f'{duration:g}']
+    args += ['--delay', str(delay)] if delay is not None else []
     args += ['--one-process'] if one_process else []
     args += ['--realtime-priority', str(priority)] if priority else []
     bag = tmp / f'bag_{time.monotonic_ns()}'
@@ -512,6 +521,9 @@ def measure_realtime(duration: float, record: bool, tmp: Path,
         'recorder': record,
         'one_process': one_process,
         'realtime_priority': res.get('realtime_priority', 0),
+        'command_delay': res.get('delay'),
+        'rms_e1_um': _r(res['rms_e1_m'] * 1e6, 2) if isinstance(res.get('rms_e1_m'), float)
+        else None,
         #: the priority the sim's process runs at (0: normal; the node warns if refused)
         'sim_realtime_priority_applied': res.get('sim_realtime_priority_applied'),
     }
@@ -567,6 +579,8 @@ def merge_runs(runs: list[Any]) -> Any:
 
 
 def _targets(r: dict[str, Any]) -> dict[str, Any]:
+    """The issue's targets on the default loop (``realtime``: three processes, delay 1,
+    normal scheduling); ``realtime_comparison`` has every realtime phase side by side."""
     rt = r.get('realtime') or {}
 
     def ok(v: Any, test: Any) -> bool | None:
@@ -586,7 +600,8 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
 
 
 _PHASES = ('pure', 'executors', 'realtime', 'realtime_recorder', 'realtime_one_process',
-           'realtime_fifo', 'lockstep', 'lockstep_one_process')
+           'realtime_fifo', 'realtime_delay2', 'realtime_delay2_fifo', 'lockstep',
+           'lockstep_one_process')
 #: ``realtime_fifo``: the SCHED_FIFO priority of the plant and controller processes
 FIFO_PRIORITY = 50
 _ROS_PHASES = _PHASES[1:]
@@ -633,6 +648,11 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         _err(f'realtime, three processes, SCHED_FIFO {FIFO_PRIORITY}: {opts.duration:g} s')
         r['realtime_fifo'] = measure_realtime(opts.duration, False, tmp,
                                               priority=FIFO_PRIORITY)
+    for name, prio in (('realtime_delay2', 0), ('realtime_delay2_fifo', FIFO_PRIORITY)):
+        if name not in skip:
+            _err(f'realtime, three processes, command delay 2 (delay_comp 2)'
+                 f'{f", SCHED_FIFO {prio}" if prio else ""}: {opts.duration:g} s')
+            r[name] = measure_realtime(opts.duration, False, tmp, priority=prio, delay=2)
     if 'lockstep' not in skip:
         _err(f'lockstep: {opts.duration:g} simulated s')
         ls = measure_lockstep(opts.duration)
@@ -667,6 +687,11 @@ def main(argv: list[str] | None = None) -> int:
             runs.append(_one_run(opts, Path(d)))
     result.update(merge_runs(runs))
     result['targets'] = _targets(result)
+    keys = ('loop_rate_hz', 'lost_commands', 'missed_samples', 'rtt_p50_us', 'rtt_p99_us',
+            'cpu_percent_total', 'rms_e1_um')
+    result['realtime_comparison'] = {
+        n: {k: result[n].get(k) for k in keys} for n in _PHASES
+        if n.startswith('realtime') and isinstance(result.get(n), dict)}
     result['machine']['load_average_at_end'] = [round(v, 2) for v in os.getloadavg()]
     result['bench_wall_s'] = round(time.monotonic() - t0, 1)
     if opts.runs > 1:

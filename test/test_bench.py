@@ -57,6 +57,17 @@ def test_bench_json(tmp_path):
     assert 500.0 < one['loop_rate_hz'] < 1500.0, one
     assert set(one['cpu_percent']) == {'eha_composed', 'eha_run'}, one
     assert one['cpu_percent_total'] == one['cpu_percent']['eha_composed']
+    for phase, prio, delay in (('realtime_fifo', 50, 1), ('realtime_delay2', 0, 2),
+                               ('realtime_delay2_fifo', 50, 2)):
+        rt = m[phase]
+        assert rt['status'] == 'complete', rt
+        assert rt['realtime_priority'] == prio and rt['command_delay'] == delay, rt
+        assert rt['sim_realtime_priority_applied'] in (0, prio), rt
+        assert 500.0 < rt['loop_rate_hz'] < 1500.0, rt
+    assert set(m['realtime_comparison']) == {'realtime', 'realtime_recorder',
+                                             'realtime_one_process', 'realtime_fifo',
+                                             'realtime_delay2', 'realtime_delay2_fifo'}
+    assert all(_num(v['rms_e1_um']) for v in m['realtime_comparison'].values())
     assert 'eha_recorder' in m['realtime_recorder']['cpu_percent']
     assert 'eha_recorder' not in m['realtime']['cpu_percent']
 
