@@ -29,7 +29,10 @@ Phases (one invocation, every child process ended before it returns):
   side by side;
 * ``lockstep`` and ``lockstep_one_process``: ``eha run --mode lockstep`` samples per second,
   three processes and one (``lockstep_samples_per_s``, ``..._one_process``).  Both include
-  ``eha run``'s monitor, a fourth process that receives two topics per sample.
+  ``eha run``'s monitor, a fourth process that receives two topics per sample;
+* ``lockstep_nodes_only``: the loop's own lockstep throughput, the node processes started
+  directly (three, and ``eha_composed``) with no monitor: ``lockstep_nodes_only_samples_per_s``
+  and ``..._one_process``.
 
 ``--runs N`` repeats every phase N times and reports the median of every number (the
 per-run values under ``per_run``).  ``--duration`` bounds each realtime phase (default 5 s);
@@ -548,6 +551,56 @@ def measure_lockstep(duration: float, one_process: bool = False) -> dict[str, An
     return out
 
 
+def measure_lockstep_nodes_only(duration: float, one_process: bool,
+                                tmp: Path) -> dict[str, Any]:
+    """The loop's own lockstep throughput: the node processes (three, or ``eha_composed``)
+    started directly with the packaged params, no monitor and no ``eha run``; the sim's
+    summary gives samples per second."""
+    from eha_control import params as P
+    from eha_control.bringup import ProcessSpec
+
+    summary = tmp / f'lockstep_{time.monotonic_ns()}.json'
+    pf = str(P.config_path('eha.yaml'))
+    sim_args = ['-p', 'eha_sim:use_sim_time:=true', '-p', f'eha_sim:duration:={duration!r}',
+                '-p', f'eha_sim:summary_file:={summary}']
+    if one_process:
+        specs = [ProcessSpec('eha_composed', 'eha_composed', 'eha_control.composed',
+                             ['-p', 'use_sim_time:=true', *sim_args])]
+    else:
+        specs = [ProcessSpec(n, exe, mod, ['-p', 'use_sim_time:=true'])
+                 for n, exe, mod in (('eha_controller', 'eha_controller_node',
+                                      'eha_control.controller_node'),
+                                     ('eha_reference', 'eha_reference_node',
+                                      'eha_control.reference_node'))]
+        specs.append(ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node',
+                                 ['-p', 'use_sim_time:=true', *sim_args]))
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(_free_domain())
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    procs: list[subprocess.Popen[bytes]] = []
+    deadline = time.monotonic() + 30.0 + 10.0 * duration
+    try:
+        for spec in specs:
+            procs.append(subprocess.Popen(spec.command(Path(pf)), env=env,
+                                          stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL, start_new_session=True))
+        while time.monotonic() < deadline and not summary.exists():
+            if any(p.poll() is not None for p in procs):
+                break
+            time.sleep(0.05)
+    finally:
+        _stop_procs(procs)
+    try:
+        res = json.loads(summary.read_text(encoding='utf-8'))
+    except (OSError, ValueError):
+        return {'status': 'failed', 'lockstep_samples_per_s': None,
+                'exit_codes': [p.returncode for p in procs]}
+    return {'status': 'complete' if res.get('done') else 'incomplete',
+            'samples': res.get('samples'),
+            'lockstep_samples_per_s': _r(res.get('rate_hz'), 1),
+            'processes': len(specs)}
+
+
 def _phase_health(out: dict[str, Any], res: dict[str, Any], err: str) -> None:
     """A node that did not exit cleanly does not void a complete run's figures: its exit
     code is reported (``node_exit_codes``) with the end of ``eha run``'s stderr."""
@@ -594,6 +647,10 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
         'lockstep_ge_5000': ok(r.get('lockstep_samples_per_s'), lambda v: v >= 5000),
         'lockstep_one_process_ge_5000': ok(r.get('lockstep_samples_per_s_one_process'),
                                            lambda v: v >= 5000),
+        'lockstep_nodes_only_ge_5000': ok(r.get('lockstep_nodes_only_samples_per_s'),
+                                          lambda v: v >= 5000),
+        'lockstep_nodes_only_one_process_ge_5000': ok(
+            r.get('lockstep_nodes_only_samples_per_s_one_process'), lambda v: v >= 5000),
         'controller_step_le_3us': ok(r.get('controller_step_us'), lambda v: v <= 3),
         'offline_ge_50x': ok(r.get('offline_realtime_factor'), lambda v: v >= 50),
     }
@@ -601,7 +658,7 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
 
 _PHASES = ('pure', 'executors', 'realtime', 'realtime_recorder', 'realtime_one_process',
            'realtime_fifo', 'realtime_delay2', 'realtime_delay2_fifo', 'lockstep',
-           'lockstep_one_process')
+           'lockstep_one_process', 'lockstep_nodes_only')
 #: ``realtime_fifo``: the SCHED_FIFO priority of the plant and controller processes
 FIFO_PRIORITY = 50
 _ROS_PHASES = _PHASES[1:]
@@ -663,6 +720,14 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         ls = measure_lockstep(opts.duration, one_process=True)
         r['lockstep_one_process'] = ls
         r['lockstep_samples_per_s_one_process'] = ls['lockstep_samples_per_s']
+    if 'lockstep_nodes_only' not in skip:
+        _err(f'lockstep, the nodes alone (no monitor), three processes and one: '
+             f'{opts.duration:g} simulated s each')
+        three = measure_lockstep_nodes_only(opts.duration, False, tmp)
+        one = measure_lockstep_nodes_only(opts.duration, True, tmp)
+        r['lockstep_nodes_only'] = {'three_processes': three, 'one_process': one}
+        r['lockstep_nodes_only_samples_per_s'] = three['lockstep_samples_per_s']
+        r['lockstep_nodes_only_samples_per_s_one_process'] = one['lockstep_samples_per_s']
     return r
 
 
@@ -697,8 +762,11 @@ def main(argv: list[str] | None = None) -> int:
     if opts.runs > 1:
         result['per_run'] = runs
     print(json.dumps(result, indent=None if opts.json else 1))
-    failed = [n for n in _ROS_PHASES[1:]
-              if n in result and result[n].get('status') != 'complete']
+    phases = {n: result[n] for n in _ROS_PHASES[1:] if n in result}
+    if 'lockstep_nodes_only' in phases:
+        for sub, res in phases.pop('lockstep_nodes_only').items():
+            phases[f'lockstep_nodes_only.{sub}'] = res
+    failed = [n for n, res in phases.items() if res.get('status') != 'complete']
     if failed:
         _err(f'phase(s) failed: {", ".join(failed)}')
         return 1

@@ -116,13 +116,15 @@ def render() -> str:
         '',
         '* **realtime** (`use_sim_time: false`): the sim publishes sample k at t_k = '
         'epoch + k/rate on the wall clock; the command for sample k must arrive before '
-        't_{k+1}, else it is a *lost command* and the newest command received is held (the '
-        'sim counts these, and samples whose tick came a whole period late).  The reference '
-        'profile starts (t = 0) at the first `joint_states` sample.',
+        't_{k+d} (d = `eha_sim.command_delay`, default 1; `eha run --delay 2` sets it and the '
+        "controller's `delay_comp` together), else it is a *lost command* and the newest "
+        'command received is held (the sim counts these, and separately the samples whose '
+        'tick came a whole period late, which are never published: `missed_samples`).  The '
+        'reference profile starts (t = 0) at the first `joint_states` sample.',
         '* **lockstep** (`use_sim_time: true`): the sim publishes `/clock` (one tick per sample) '
-        'and integrates over [t_k, t_{k+1}) only when the command for sample k-1 has arrived; '
+        'and integrates over [t_k, t_{k+1}) only when the command for sample k-d has arrived; '
         'the controller waits for the reference point it needs.  A seeded run equals '
-        '`eha sim --rate 1000 --delay 1` (`offline.simulate(params, T, delay=1)`) sample by '
+        '`eha sim --rate 1000 --delay d` (`offline.simulate(params, T, delay=d)`) sample by '
         'sample.  Start-up handshake: sample 0 is re-published every 0.1 s until its command '
         'comes back.',
         '',

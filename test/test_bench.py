@@ -75,6 +75,12 @@ def test_bench_json(tmp_path):
     assert m['lockstep_one_process']['status'] == 'complete'
     assert _num(m['lockstep_samples_per_s_one_process'])
     assert m['lockstep_samples_per_s_one_process'] > 100.0
+    alone = m['lockstep_nodes_only']
+    assert alone['three_processes']['status'] == 'complete', alone
+    assert alone['one_process']['status'] == 'complete', alone
+    assert alone['three_processes']['processes'] == 3 and alone['one_process']['processes'] == 1
+    assert m['lockstep_nodes_only_samples_per_s'] > 100.0
+    assert m['lockstep_nodes_only_samples_per_s_one_process'] > 100.0
 
     assert 0.0 < m['controller_step_us'] < 1000.0
     assert 0.0 < m['sim_step_us'] < 1000.0
