@@ -19,7 +19,8 @@ __all__ = ['render']
 _NODES = (
     ('eha_sim', 'eha_sim_node', 'eha_sim.sim_node',
      'the simulated EHA: publishes `joint_states` (and `sim/ground_truth`) at `rate_hz`, '
-     'applies each `valve_command` over the sample after next (ZOH, one sample of delay); '
+     'applies each `valve_command` `command_delay` samples later (ZOH; default 1: over the '
+     'sample after next); '
      'lockstep: owns `/clock` and waits for every command'),
     ('eha_controller', 'eha_controller_node', 'eha_control.controller_node',
      'observer + cascade/pole-placement law: one `valve_command` (and `controller_state`) per '
@@ -165,7 +166,7 @@ def render() -> str:
         'eha run --mode realtime --case 2 --duration 10          # wall-clock 1 kHz',
         'eha run --params my.yaml --set eha_controller.K1=150.0  # any parameter, validated',
         'eha run --one-process --mode lockstep --duration 10     # the three nodes in one process',
-        'eha run --realtime-priority 50 --duration 10            # plant + controller SCHED_FIFO',
+        'eha run --delay 2 --realtime-priority 50 --duration 10  # 2 periods per command, SCHED_FIFO',
         '```',
         '',
         '`eha run` picks a free ROS_DOMAIN_ID unless one is set and limits discovery to this '
@@ -175,7 +176,10 @@ def render() -> str:
         'measured in the sim) and `cpu_percent` per node.  `--one-process` starts '
         '`eha_composed` instead of the three node processes (see Nodes); '
         '`--realtime-priority P` sets the `realtime_priority` parameter of the plant and '
-        'the controller (SCHED_FIFO; realtime mode only).  Exit code 0: run complete, every '
+        'the controller (SCHED_FIFO; realtime mode only); `--delay N` sets '
+        '`eha_sim.command_delay` and `eha_controller.delay_comp` to N.  On a small or shared '
+        'machine `--delay 2 --realtime-priority 50` is the loop that loses (almost) no '
+        'commands (README, Performance).  Exit code 0: run complete, every '
         'node exited 0; 1: a node failed or the run did not complete; 2: bad parameters; 130: '
         'interrupted.',
         '',
