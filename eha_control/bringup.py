@@ -66,6 +66,17 @@ class ProcessSpec:
         return [*head, '--ros-args', '--params-file', str(params_file), *self.ros_args]
 
 
+#: node-local parameters that ``eha run`` sets on its own: ``--set`` refuses them
+_RUN_OWNED = {
+    'eha_sim.duration': 'use --duration',
+    'eha_sim.summary_file': 'it reads the sim summary from its log directory',
+    'eha_sim.wait_for_subscribers': 'it counts its monitor and the recorder',
+    'eha_sim.use_sim_time': 'use --mode',
+    'eha_controller.use_sim_time': 'use --mode',
+    'eha_reference.use_sim_time': 'use --mode',
+}
+
+
 def ros_arg(node: str, name: str, value: Any) -> list[str]:
     """``-p node:name:=value`` with the value written so rcl reads back its type."""
     if isinstance(value, bool):
@@ -140,6 +151,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
         emu = ['--port', str(device_port)]
         for name, value in sorted(overrides.get('eha_sim', {}).items()):
+            if name not in P.SCHEMA['eha_sim']:
+                continue  # a node-local one (safety, scheduling): the driver node's, not the device's
             text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
             emu += ['--set', f'eha_sim.{name}={text}']
         specs.insert(0, ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.emulator', emu,
@@ -436,8 +449,12 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
             sets[:0] = [f'eha_sim.command_delay={opts.delay}',
                         f'eha_controller.delay_comp={opts.delay}']
         for s in sets:
-            P.parse_override(s, values)
             key = s.split('=', 1)[0]
+            if key in _RUN_OWNED:
+                print(f'eha run: --set {s}: {key} is set by eha run itself '
+                      f'({_RUN_OWNED[key]})', file=err)
+                return 2
+            P.parse_override(s, values, node_local=True)
             node, name = key.split('.', 1)
             overrides[node][name] = values[node][name]
     except P.ParamError as exc:

@@ -41,22 +41,15 @@ from rclpy.node import Node
 
 from eha_control import params as P
 from eha_control.controller import Controller
-from eha_control.ros_params import (REALTIME_PRIORITY, Extra, Throttle, declare_extras,
-                                    declare_schema, diagnostic_array, guard_live_changes,
-                                    run_node)
+from eha_control.node_params import CONTROLLER_EXTRAS
+from eha_control.ros_params import (Throttle, declare_extras, declare_schema,
+                                    diagnostic_array, guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 
 __all__ = ['ControllerNode', 'ReferenceBuffer', 'main']
 
 SECTION = 'eha_controller'
-EXTRAS = (
-    Extra('state_timeout', 0.02, 'realtime: a joint_states sample older than this is rejected '
-          'as stale, and no valid one for this long is a lost state (reported) [s]',
-          1.0e-3, 10.0),
-    Extra('max_future', 0.05, 'realtime: a joint_states stamp more than this ahead of the node '
-          'clock is rejected [s]', 0.0, 10.0),
-    REALTIME_PRIORITY,
-)
+EXTRAS = CONTROLLER_EXTRAS  #: node-local parameters (eha_control.node_params)
 _REF_WINDOW_NS = 1_000_000_000  #: realtime: a reference stamp further away is rejected
 RefSample = tuple[float, float, float, float]
 

@@ -213,16 +213,41 @@ SCHEMA: dict[str, dict[str, Spec]] = {
 }
 
 
-def check(node: str, name: str, value: Any, source: str = '<value>') -> Any:
-    """Return ``value`` if valid for ``node.name``, else raise ``ParamError`` saying why."""
+def node_local_spec(node: str, name: str) -> Spec | None:
+    """The ``Spec`` of a node-local parameter (``eha_control.node_params``), or None."""
+    from eha_control.node_params import NODE_LOCAL
+
+    e = NODE_LOCAL.get(node, {}).get(name)
+    if e is None:
+        return None
+    return Spec(type(e.default), e.default, e.description, '',
+                -INF if e.lo is None else e.lo, INF if e.hi is None else e.hi,
+                read_only=e.read_only)
+
+
+def check(node: str, name: str, value: Any, source: str = '<value>', *,
+          node_local: bool = False) -> Any:
+    """Return ``value`` if valid for ``node.name``, else raise ``ParamError`` saying why.
+
+    ``node_local``: also accept the node's own parameters (``eha_control.node_params``)."""
     specs = SCHEMA.get(node)
     if specs is None:
         msg = f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
         raise ParamError(msg)
     spec = specs.get(name)
+    if spec is None and node_local:
+        spec = node_local_spec(node, name)
     if spec is None:
+        local = node_local_spec(node, name) is not None
+        known = set(specs)
+        if node_local:
+            from eha_control.node_params import NODE_LOCAL
+
+            known |= set(NODE_LOCAL.get(node, {}))
         msg = (f'{source}: unknown parameter {node}.{name}; known for {node}: '
-               f'{", ".join(sorted(specs))}')
+               f'{", ".join(sorted(known))}' + (
+                   f' ({name} is a parameter of the {node} node only: `eha run --set` '
+                   'and the params file reach it)' if local else ''))
         raise ParamError(msg)
     where = f'{source}: {node}.{name} = {value!r}'
     if spec.type is float:
@@ -241,7 +266,7 @@ def check(node: str, name: str, value: Any, source: str = '<value>') -> Any:
     if spec.choices and value not in spec.choices:
         msg = f'{where} is not allowed: expected {spec.range_text()}'
         raise ParamError(msg)
-    if spec.type is str and not value:
+    if spec.type is str and not value and spec.default != '':
         msg = f'{where} is not allowed: expected {spec.range_text()}'
         raise ParamError(msg)
     if spec.type in (int, float):
@@ -264,6 +289,9 @@ def load_params(path: str | Path | None) -> dict[str, dict[str, Any]]:
 
     ``/**`` values apply to every node that declares them; a node's own section wins.
     Sections for nodes this package does not know (e.g. a hardware driver's) are ignored.
+    A node's own parameters (``eha_control.node_params``: ``command_timeout``,
+    ``realtime_priority``, ...) are checked the same way but not returned: the nodes read
+    them from the file.
     """
     out = defaults()
     if path is None:
@@ -304,12 +332,24 @@ def load_params(path: str | Path | None) -> dict[str, dict[str, Any]]:
             out[node][name] = check(node, name, value, source)
     for node, values in per_node.items():
         for name, value in values.items():
-            out[node][name] = check(node, name, value, source)
+            if name in SCHEMA[node] or name in _ROS_STANDARD:
+                if name in SCHEMA[node]:
+                    out[node][name] = check(node, name, value, source)
+            else:
+                check(node, name, value, source, node_local=True)
     return out
 
 
-def parse_override(text: str, params: dict[str, dict[str, Any]]) -> None:
-    """Apply ``NODE.PARAM=VALUE`` (value parsed by the parameter's type) to ``params``."""
+#: parameters every rclpy node has (a params file may set them)
+_ROS_STANDARD = ('use_sim_time', 'start_type_description_service')
+
+
+def parse_override(text: str, params: dict[str, dict[str, Any]], *,
+                   node_local: bool = False) -> None:
+    """Apply ``NODE.PARAM=VALUE`` (value parsed by the parameter's type) to ``params``.
+
+    ``node_local``: a node's own parameters (``eha_control.node_params``) are accepted too
+    (``eha run``, which passes them to the node); ``eha sim`` has no nodes to pass them to."""
     source = f'--set {text}'
     if '=' not in text or '.' not in text.split('=', 1)[0]:
         msg = f'{source}: expected NODE.PARAM=VALUE, e.g. eha_controller.K1=100.0'
@@ -317,8 +357,10 @@ def parse_override(text: str, params: dict[str, dict[str, Any]]) -> None:
     key, raw = text.split('=', 1)
     node, name = key.split('.', 1)
     spec = SCHEMA.get(node, {}).get(name)
+    if spec is None and node_local and node in SCHEMA:
+        spec = node_local_spec(node, name)
     if spec is None:
-        check(node, name, None, source)  # raises with the known names
+        check(node, name, None, source, node_local=node_local)  # raises, naming the known
         raise AssertionError  # pragma: no cover
     value: Any
     try:
@@ -336,7 +378,7 @@ def parse_override(text: str, params: dict[str, dict[str, Any]]) -> None:
     except ValueError:
         msg = f'{source}: {node}.{name} = {raw!r} has the wrong type: expected {spec.range_text()}'
         raise ParamError(msg) from None
-    params[node][name] = check(node, name, value, source)
+    params[node][name] = check(node, name, value, source, node_local=node_local)
 
 
 def _model(values: dict[str, Any]) -> EHAParams:

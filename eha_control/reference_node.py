@@ -34,18 +34,15 @@ from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectoryPoint
 
 from eha_control import params as P
-from eha_control.ros_params import (Extra, declare_extras, declare_schema, diagnostic_array,
+from eha_control.node_params import REFERENCE_EXTRAS
+from eha_control.ros_params import (declare_extras, declare_schema, diagnostic_array,
                                     guard_live_changes, run_node)
 from eha_msgs_py import contract as C
 
 __all__ = ['ReferenceNode', 'main']
 
 SECTION = 'eha_reference'
-EXTRAS = (
-    Extra('publish_every', 0, 'publish a preview every N samples (0: auto = preview // 2; 1: '
-          'every sample); every sample stays covered while N <= preview, and the controller '
-          'needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
-)
+EXTRAS = REFERENCE_EXTRAS  #: node-local parameters (eha_control.node_params)
 
 
 class ReferenceNode(Node):

@@ -23,10 +23,10 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from eha_control import params as P
+from eha_control.node_params import REALTIME_PRIORITY, Extra  # (re-exported)
 
 __all__ = [
     'ConfigError',
@@ -51,26 +51,6 @@ _STANDARD = ('use_sim_time', 'start_type_description_service')
 
 class ConfigError(RuntimeError):
     """The node cannot start with this configuration (message names parameter and source)."""
-
-
-@dataclass(frozen=True)
-class Extra:
-    """A node-local parameter that is not part of the shared schema (run-time plumbing)."""
-
-    name: str
-    default: Any
-    description: str
-    lo: float | None = None
-    hi: float | None = None
-    read_only: bool = True
-
-
-#: node-local on the loop's nodes (plant and controller): SCHED_FIFO for the whole process
-REALTIME_PRIORITY = Extra(
-    'realtime_priority', 0, 'realtime mode: run every thread of this process (executor and '
-    'DDS) under SCHED_FIFO at this priority (1-98, as ros2_control_node\'s thread_priority); '
-    '0: normal scheduling.  Needs CAP_SYS_NICE or an rtprio limit; if refused the node warns '
-    'and runs on.  Ignored in lockstep', 0, 98)
 
 
 def apply_realtime_priority(nodes: Sequence[Any], logger: Any) -> int:

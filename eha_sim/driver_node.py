@@ -25,21 +25,13 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from eha_control.ros_params import Extra, run_node
+from eha_control.node_params import DRIVER_EXTRAS
+from eha_control.ros_params import run_node
 from eha_sim.driver import Driver
 from eha_sim.sim_node import EXTRAS, PlantNode
 from eha_sim.udp_driver import UdpDriver
 
 __all__ = ['DRIVER_EXTRAS', 'DriverNode', 'main']
-
-DRIVER_EXTRAS = (
-    Extra('device_host', '127.0.0.1', 'actuator address (UDP, wire format eha_sim.wire)'),
-    Extra('device_port', 47800, 'actuator UDP port', 1, 65535),
-    Extra('sensor_timeout', 0.02, 'no valid sensor frame for this long -> driver fault [s]',
-          1.0e-3, 10.0),
-    Extra('connect_timeout', 0.5, 'one start-up attempt to reach the device waits this long; '
-          'the node keeps retrying [s]', 0.01, 60.0),
-)
 
 
 class DriverNode(PlantNode):

@@ -59,27 +59,20 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from eha_control import params as P
-from eha_control.ros_params import (REALTIME_PRIORITY, ConfigError, Extra, Throttle,
-                                    declare_extras, declare_schema, diagnostic_array,
-                                    guard_live_changes, run_node)
+from eha_control.node_params import PLANT_EXTRAS, SAFETY_EXTRAS
+from eha_control.ros_params import (ConfigError, Extra, Throttle, declare_extras,
+                                    declare_schema, diagnostic_array, guard_live_changes,
+                                    run_node)
 from eha_msgs_py import contract as C
 from eha_sim.driver import Driver, DriverError, Reading, SimDriver
-from eha_sim.safety import SAFETY_PARAMS, SafetyConfig, SafetyLayer
+from eha_sim.safety import SafetyConfig, SafetyLayer
 
 __all__ = ['EXTRAS', 'PlantNode', 'RttHistogram', 'SAFETY_EXTRAS', 'SimNode', 'main']
 
 SECTION = 'eha_sim'
-EXTRAS = (
-    Extra('duration', 0.0, 'run length [s]; the sim stops after round(duration*rate)+1 samples '
-          '(0: run until shut down)', 0.0, 1.0e9),
-    Extra('summary_file', '', 'write the run summary (rate, lost commands, RTT) as JSON here '
-          "at the end of the run and at exit ('': do not write)"),
-    Extra('wait_for_subscribers', 0, 'wait for this many sim/ground_truth subscriptions '
-          '(monitor, recorder) before publishing sample 0', 0, 100),
-)
-#: the safety layer's parameters (every plant node: sim and drivers; eha_sim.safety)
-SAFETY_EXTRAS = tuple(Extra(n, d, desc, lo, hi) for n, d, desc, lo, hi in SAFETY_PARAMS)
-EXTRAS = EXTRAS + SAFETY_EXTRAS + (REALTIME_PRIORITY,)
+#: the node-local parameters of every plant node (run length, safety layer, scheduling;
+#: defined in eha_control.node_params, where eha run and the params checks read them too)
+EXTRAS = PLANT_EXTRAS
 _HANDSHAKE_PERIOD_S = 0.1
 _SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
 

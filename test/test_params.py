@@ -75,3 +75,48 @@ def test_override_parses_by_type() -> None:
     assert params['eha_sim']['noise'] is False and params['eha_controller']['mu'] == 3
     with pytest.raises(ParamError, match='NODE.PARAM=VALUE'):
         parse_override('K1=3.0', params)
+
+
+def test_node_local_parameters_in_a_params_file_are_checked_not_rejected(tmp_path: Path) -> None:
+    """One params file configures every node: the nodes' own parameters (safety limits,
+    scheduling, the reference stride) and ROS's ``use_sim_time`` pass the same checks as
+    the nodes make, and are not mistaken for unknown names."""
+    f = tmp_path / 'p.yaml'
+    f.write_text('eha_sim:\n  ros__parameters:\n    command_timeout: 0.01\n'
+                 '    realtime_priority: 50\n    summary_file: ""\n    use_sim_time: true\n'
+                 'eha_controller:\n  ros__parameters:\n    max_future: 0.1\n'
+                 'eha_reference:\n  ros__parameters:\n    publish_every: 5\n', encoding='utf-8')
+    values = load_params(f)
+    assert 'command_timeout' not in values['eha_sim']  # the nodes read them from the file
+    f.write_text('eha_sim:\n  ros__parameters:\n    realtime_priority: 120\n', encoding='utf-8')
+    with pytest.raises(ParamError, match=r'eha_sim.realtime_priority = 120 is out of range: '
+                                         r'expected integer in \[0, 98\]'):
+        load_params(f)
+    f.write_text('eha_controller:\n  ros__parameters:\n    state_timeout: 1\n', encoding='utf-8')
+    with pytest.raises(ParamError, match=r'wrong type.*write 1.0'):
+        load_params(f)
+
+
+def test_node_local_overrides_only_where_a_node_takes_them() -> None:
+    values = load_params(None)
+    parse_override('eha_sim.command_timeout=0.01', values, node_local=True)
+    parse_override('eha_controller.realtime_priority=30', values, node_local=True)
+    assert values['eha_sim']['command_timeout'] == 0.01
+    assert values['eha_controller']['realtime_priority'] == 30
+    with pytest.raises(ParamError, match='out of range'):
+        parse_override('eha_sim.velocity_limit=0.0', values, node_local=True)
+    # eha sim has no node to hand them to: refused, saying where they belong
+    with pytest.raises(ParamError, match=r'command_timeout is a parameter of the eha_sim '
+                                         r'node only'):
+        parse_override('eha_sim.command_timeout=0.01', values)
+    with pytest.raises(ParamError, match='unknown parameter eha_reference.realtime_priority'):
+        parse_override('eha_reference.realtime_priority=3', values, node_local=True)
+
+
+def test_eha_run_refuses_the_values_it_sets_itself() -> None:
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--set',
+                        'eha_sim.duration=3.0'], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and 'set by eha run itself (use --duration)' in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--delay', '0'],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and '--delay must be an integer in [1, 10]' in r.stderr, r.stderr
