@@ -78,8 +78,10 @@ $(COLCON_STAMP): Makefile
 # recorder; `eha run` writes the bag and its report (metrics.json, figure.png) and prints the paths.
 demo: venv
 	@rm -rf runs/demo && mkdir -p runs/demo
-	$(VENV)/bin/eha sim --params config/eha.yaml --case 1 --plot runs/demo/offline.png
-	$(VENV)/bin/eha run --params config/eha.yaml --mode realtime --case 1 --duration 5 --bag runs/demo/bag
+	$(VENV)/bin/eha sim --params config/eha.yaml --case 1 --delay 2 --set eha_controller.delay_comp=2 \
+		--plot runs/demo/offline.png
+	$(VENV)/bin/eha run --params config/eha.yaml --mode realtime --case 1 --duration 5 --delay 2 \
+		--realtime-priority 50 --bag runs/demo/bag
 
 test: venv colcon-venv
 	$(VPY) -m pytest -q test
