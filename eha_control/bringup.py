@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from eha_control import params as P
+from eha_control.node_params import REALTIME_PRIORITY
 
 __all__ = ['Monitor', 'ProcessSpec', 'build_parser', 'choose_domain_id', 'main',
            'process_specs', 'ros_arg']
@@ -152,7 +153,7 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         emu = ['--port', str(device_port)]
         for name, value in sorted(overrides.get('eha_sim', {}).items()):
             if name not in P.SCHEMA['eha_sim']:
-                continue  # a node-local one (safety, scheduling): the driver node's, not the device's
+                continue  # node-local (safety, scheduling): the driver node's, not the device's
             text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
             emu += ['--set', f'eha_sim.{name}={text}']
         specs.insert(0, ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.emulator', emu,
@@ -443,8 +444,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         if opts.delay is not None:
             spec = P.SCHEMA['eha_sim']['command_delay']
             if not spec.lo <= opts.delay <= spec.hi:
-                print(f'eha run: --delay must be an {spec.range_text()} (samples), got {opts.delay}',
-                      file=err)
+                print(f'eha run: --delay must be an {spec.range_text()} (samples), '
+                      f'got {opts.delay}', file=err)
                 return 2
             sets[:0] = [f'eha_sim.command_delay={opts.delay}',
                         f'eha_controller.delay_comp={opts.delay}']
@@ -472,9 +473,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         print(f"eha run: warning: eha_sim.command_delay = {values['eha_sim']['command_delay']} "
               f"but eha_controller.delay_comp = {values['eha_controller']['delay_comp']}: the "
               'controller compensates a different delay than the plant applies', file=err)
-    if not 0 <= opts.realtime_priority <= 98:
-        print(f'eha run: --realtime-priority must be in [0, 98], got {opts.realtime_priority}',
-              file=err)
+    prio = REALTIME_PRIORITY
+    if not prio.lo <= opts.realtime_priority <= prio.hi:
+        print(f'eha run: --realtime-priority must be in [{prio.lo}, {prio.hi}], '
+              f'got {opts.realtime_priority}', file=err)
         return 2
     if opts.one_process and opts.plant != 'sim':
         print(f'eha run: --one-process runs the simulated plant only (not --plant {opts.plant}):'

@@ -160,7 +160,7 @@ def render() -> str:
         'eha run --mode realtime --case 2 --duration 10          # wall-clock 1 kHz',
         'eha run --params my.yaml --set eha_controller.K1=150.0  # any parameter, validated',
         'eha run --one-process --mode lockstep --duration 10     # the three nodes in one process',
-        'eha run --delay 2 --realtime-priority 50 --duration 10  # 2 periods per command, SCHED_FIFO',
+        'eha run --delay 2 --realtime-priority 50 --duration 10  # 2 periods/command, FIFO',
         '```',
         '',
         '`eha run` picks a free ROS_DOMAIN_ID unless one is set and limits discovery to this '

@@ -327,14 +327,9 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
             # instead of a multi-millisecond pause that makes a tick late
             gc.collect()
             gc.freeze()
-        if len(nodes) == 1:
-            node = nodes[0]
-            while rclpy.ok() and not stop and not getattr(node, 'finished', False):
-                executor.spin_once(timeout_sec=0.1)
-        else:
-            while rclpy.ok() and not stop and not any(getattr(n, 'finished', False)
-                                                      for n in nodes):
-                executor.spin_once(timeout_sec=0.1)
+        watch = [n for n in nodes if hasattr(n, 'finished')]  #: nodes that can end the run
+        while rclpy.ok() and not stop and not any(n.finished for n in watch):
+            executor.spin_once(timeout_sec=0.1)
         code = exit_code()
     except ConfigError as exc:
         rclpy.logging.get_logger(logger_name).fatal(f'invalid configuration: {exc}')
