@@ -36,7 +36,7 @@ Phases (one invocation, every child process ended before it returns):
 
 ``--runs N`` repeats every phase N times and reports the median of every number (the
 per-run values under ``per_run``).  ``--duration`` bounds each realtime phase (default 5 s);
-the whole default bench takes about 100 s.  Progress goes to stderr.
+the whole default bench takes about 80 s.  Progress goes to stderr.
 
 ROS_DOMAIN_ID: a free one of 70-89 per phase (``EHA_BENCH_DOMAINS=lo-hi`` to change).
 """
