@@ -396,14 +396,24 @@ class PlantNode(Node):
         if self.n_samples and k >= self.n_samples - 1:
             self._finish()
 
-    def _integrate(self, u: float) -> None:
+    def _integrate(self, u: float, *, missed: bool = False) -> None:
         """Hold ``u`` over [t_k, t_{k+1}): through the safety layer to the driver (the sim
-        integrates and measures sample k + 1), then ``applied_current`` stamped t_k."""
-        self._held = u
+        integrates and measures sample k + 1), then ``applied_current`` stamped t_k.
+
+        ``missed``: an interval this process slept through (its tick came whole periods
+        late).  The node wrote nothing then, so the device held the current it had last been
+        given, as an output stage does: ``self.applied`` is written again, outside the safety
+        layer, which could not have acted either; its watchdog judges the silence from the
+        first tick the node is awake for.  (Offline, a 20 ms freeze of the plant process
+        costs 12 um RMS e1 this way, and 150 um if 0 A were applied from its start.)"""
+        if not missed:
+            self._held = u
         sl = self.safety
         r = self._r
         trips = sl.counters.watchdog_trips
-        if r is None:  # no valid reading for this sample: nothing to judge the limits by
+        if missed:
+            a = self.applied
+        elif r is None:  # no valid reading for this sample: nothing to judge the limits by
             sl.counters.written += 1
             sl.counters.fault_samples += 1
             a = 0.0
@@ -451,7 +461,8 @@ class PlantNode(Node):
             self.k += 1
             self._sent[self.k & 1023] = 0
             self.missed_samples += 1
-            self._latch_and_integrate()
+            self._latch(self.k)  # (what was due, and what is lost, counted as on time)
+            self._integrate(self.applied, missed=True)
             if self.throttle('t3'):
                 self.get_logger().warning(f'late tick: skipped sample {self.k}')
         self._publish_next()

@@ -1,8 +1,11 @@
 """A stalled plant process (SIGSTOP for 150 ms, as a VM or a hardware driver can stall):
-the sim integrates through the periods it missed without publishing them, counts them as
-``missed_samples`` and not as lost commands (a sample never published has no command to
-lose), trips its watchdog, and the loop runs on to a complete, stable run.  Real node
-processes in real time; the numbers are the sim's own summary."""
+the sim integrates through the periods it missed without publishing them, holding the
+current it last wrote (as a device's output stage would: the node could not write anything
+else), counts them as ``missed_samples`` and not as lost commands (a sample never published
+has no command to lose), and the loop runs on to a complete, stable run.  (Whether its
+watchdog trips once awake depends on whether the commands queued during the stall are taken
+before the first tick: not asserted.)  Real node processes in real time; the numbers are the sim's own summary and
+what it published."""
 
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
     summary = tmp_path / 'summary.json'
     sim_args = ['-p', 'duration:=2.5', '-p', 'wait_for_subscribers:=1',
                 '-p', f'summary_file:={summary}']
-    with Listener(domain, [C.GROUND_TRUTH]) as lis:
+    with Listener(domain, [C.GROUND_TRUTH, C.APPLIED_CURRENT]) as lis:
         procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=False,
                             extra={'eha_sim': sim_args})
         try:
@@ -44,7 +47,9 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
             end = time.monotonic() + 30.0
             while time.monotonic() < end and not summary.exists():
                 time.sleep(0.1)
+            time.sleep(0.3)
             truth = list(lis.messages.get(C.GROUND_TRUTH.name, []))
+            applied = list(lis.messages.get(C.APPLIED_CURRENT.name, []))
         finally:
             codes = stop_all(procs)
     assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
@@ -52,8 +57,20 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
     assert s['done'] and s['missed_samples'] >= 0.6 * STALL_S * 1000, s
     # before the fix every missed sample was also a "lost command"
     assert s['lost_commands'] < 0.25 * s['missed_samples'], s
-    assert s['watchdog_trips'] >= 1, s
     # the published samples are the planned ones minus the missed ones
     assert s['samples'] == 2501 - s['missed_samples'], s
     x1 = [m.position[0] for m in truth]
     assert max(abs(v) for v in x1) < 0.05, 'the loop stayed within the stroke'
+    # the missed intervals (applied_current published, joint_states not) held the current
+    # written just before them
+    dt_ns = round(1e9 / values['eha_sim']['rate_hz'])
+    published = {C.time_to_ns(m.header.stamp) for m in truth}
+    amps = {C.time_to_ns(m.header.stamp): m.effort[0] for m in applied}
+    t0 = min(amps)
+    missed = {t for t in amps if t not in published and t > t0}
+    assert len(missed) >= 0.6 * STALL_S * 1000, (len(missed), s['missed_samples'])
+    for start in sorted(t for t in missed if t - dt_ns not in missed):
+        before, t = amps[start - dt_ns], start
+        while t in missed:
+            assert amps[t] == before, (start, t, before, amps[t])
+            t += dt_ns
