@@ -128,9 +128,11 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     if record is not None:
         from eha_control import recording
 
+        texts = [f"{n}.{k}={ros_arg(n, k, v)[1].split(':=', 1)[1]}"
+                 for n in sorted(overrides) for k, v in sorted(overrides[n].items())]
         specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
                                  recording.RECORDER_MODULE,
-                                 recording.recorder_args(record, params_file),
+                                 recording.recorder_args(record, params_file, texts),
                                  subscribes_ground_truth=True))
         watchers += 1
     # --- end eha_recorder

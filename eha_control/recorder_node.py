@@ -81,13 +81,17 @@ class RecorderNode(Node):
             description='contract topic names to record; empty = all', **ro))
         self.declare_parameter('params_file', '', ParameterDescriptor(
             description="the run's params YAML, stored in the bag's custom_data", **ro))
+        self.declare_parameter('overrides', '', ParameterDescriptor(
+            description="the run's NODE.PARAM=VALUE overrides on top of params_file, separated "
+            "by ';' (eha run --set/--case/--seed/--delay), stored in the bag's custom_data",
+            **ro))
         self.declare_parameter('stop_after_s', 0.0, ParameterDescriptor(
             description='stop and close after this long; 0 = until SIGINT/SIGTERM [s]',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0e6)], **ro))
 
         p = {n: self.get_parameter(n).value for n in (
             'output_dir', 'chunk_bytes', 'flush_period_s', 'queue_depth', 'topics',
-            'params_file', 'stop_after_s')}
+            'params_file', 'overrides', 'stop_after_s')}
         self.stop_after_s = float(p['stop_after_s'])
         wanted = [t for t in (p['topics'] or []) if t]
         known = {t.name: t for t in TOPICS}
@@ -108,6 +112,8 @@ class RecorderNode(Node):
             except OSError as err:
                 msg = f"parameter eha_recorder.params_file: cannot read {p['params_file']}: {err}"
                 raise ValueError(msg) from None
+        if p['overrides']:
+            custom['eha.overrides'] = str(p['overrides'])
         out.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.bag = BagWriter(out, chunk_bytes=int(p['chunk_bytes']), custom_data=custom)

@@ -18,6 +18,7 @@ Pure Python (no rclpy); the report imports lazily.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -58,12 +59,19 @@ def bag_dir(opts: argparse.Namespace) -> Path | None:
     return path
 
 
-def recorder_args(bag: Path, params_file: Path | None) -> list[str]:
-    """ROS arguments for the recorder process (after ``--params-file FILE``)."""
+def recorder_args(bag: Path, params_file: Path | None,
+                  overrides: Sequence[str] = ()) -> list[str]:
+    """ROS arguments for the recorder process (after ``--params-file FILE``); ``overrides``
+    (``NODE.PARAM=VALUE``, as ``eha run --set`` takes them) go into the bag with the file."""
     args = ['-p', f'{RECORDER_NODE}:output_dir:={bag.resolve()}',
             '-p', f'{RECORDER_NODE}:use_sim_time:=false']
     if params_file is not None:
         args += ['-p', f'{RECORDER_NODE}:params_file:={Path(params_file).resolve()}']
+    if overrides:
+        if any(';' in o for o in overrides):
+            msg = f"an override with ';' cannot be stored in the bag: {list(overrides)}"
+            raise ValueError(msg)
+        args += ['-p', f"{RECORDER_NODE}:overrides:={';'.join(overrides)}"]
     return args
 
 

@@ -21,12 +21,15 @@ Latency: ``latency_stamp_to_command_s`` is the receive time of ``valve_command``
 minus its stamp (= the stamp of the state it answers); it needs stamps and the recorder on
 the same clock, so it is null in lockstep (simulated-time stamps).  ``latency_state_to_command_s``
 is the receive time of the command minus that of its state, both on the recorder's clock:
-valid in every mode.  A command is *late* when that exceeds one sample period (realtime
-only: in lockstep the sim waits for every command, so ``late_commands`` is null).
+valid in every mode.  A command is *late* when that exceeds its deadline, ``command_delay``
+sample periods (realtime only: in lockstep the sim waits for every command, so
+``late_commands`` is null).
 
-The limits used for ``saturation_s`` / ``stable`` (``i_max``, position range) come from the
-params YAML the recorder stored in the bag (``eha.params_yaml``), else ``--params``, else the
-package defaults (``params_source`` says which).  matplotlib is optional: without it the
+The parameters (the limits used for ``saturation_s`` / ``stable``, ``i_max``, the position
+range, ``command_delay``) come from ``--params`` if given, else the params YAML the recorder
+stored in the bag (``eha.params_yaml``), else the package defaults; the run's own overrides
+(``eha run --set``/``--case``/``--seed``/``--delay``), stored beside it (``eha.overrides``),
+apply on top (``params_source`` says all of it).  matplotlib is optional: without it the
 figure is skipped and the JSON says so.  Exit: 0 stable, 1 unstable or no usable samples,
 2 bad usage or unreadable bag.
 """
@@ -46,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from eha_control.metrics import TRANSIENT_S, compute_metrics
+from eha_control.params import ParamError, load_params, parse_override
 
 __all__ = ['RunData', 'build_report', 'load_run', 'main']
 
@@ -100,8 +104,25 @@ def _match_topics(names: Sequence[str], ns: str | None) -> dict[str, str]:
 
 
 def _params(custom: dict[str, str], params_file: str | None) -> tuple[dict[str, Any], str]:
-    from eha_control.params import load_params
+    """The run's parameters: ``params_file``, else the YAML stored in the bag, else the
+    defaults; then the run's own overrides (``eha run --set``/``--case``/``--seed``/
+    ``--delay``), which the recorder stores beside the file (``eha.overrides``)."""
+    values, source = _params_file(custom, params_file)
+    stored = custom.get('eha.overrides', '')
+    applied = []
+    for text in (t for t in stored.split(';') if t):
+        try:
+            parse_override(text, values, node_local=True)
+            applied.append(text)
+        except ParamError as exc:  # a bag from another version: report, do not fail
+            source += f'; override {text!r} not applied ({exc})'
+    if applied:
+        source += ' + the run\'s overrides ' + ', '.join(applied)
+    return values, source
 
+
+def _params_file(custom: dict[str, str], params_file: str | None
+                 ) -> tuple[dict[str, Any], str]:
     if params_file:
         return load_params(params_file), params_file
     text = custom.get('eha.params_yaml')
@@ -237,8 +258,10 @@ def load_run(path: str | Path, *, params_file: str | None = None,
     no_cmd = [s for s in stamps if s not in cmd]
     lat_state_cmd = [(cmd[s][0] - state[s][0]) * 1e-9 for s in stamps if s in cmd]
     lat_stamp_cmd = None if sim_time else [(rx - s) * 1e-9 for s, (rx, _) in cmd.items()]
-    # in lockstep the sim waits for every command: being slower than a period is not late
-    late = None if sim_time else sum(1 for v in lat_state_cmd if v > dt_ns * 1e-9)
+    # a command has command_delay periods to arrive; in lockstep the sim waits for every
+    # command: being slower than that is not late
+    deadline_s = int(params['eha_sim']['command_delay']) * dt_ns * 1e-9
+    late = None if sim_time else sum(1 for v in lat_state_cmd if v > deadline_s)
     rx_times = [state[s][0] for s in stamps]
     wall_span = (max(rx_times) - min(rx_times)) * 1e-9 if rx_times else 0.0
     stamp_span = float(stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else 0.0
@@ -302,7 +325,7 @@ def load_run(path: str | Path, *, params_file: str | None = None,
             'duplicate_samples': duplicates,
             'samples_without_command': len(no_cmd),
             'late_commands': late,
-            'late_threshold_s': None if sim_time else dt_ns * 1e-9,
+            'late_threshold_s': None if sim_time else deadline_s,
         },
         'loop_rate_hz': (len(stamps) - 1) / stamp_span if stamp_span > 0 else None,
         'nominal_rate_hz': rate_param,

@@ -133,8 +133,13 @@ def test_signal_mid_run_leaves_a_complete_bag(tmp_path: Path, procs: Procs, sig:
     assert 'closed' in (tmp_path / 'rec.log').read_text()
 
 
-def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: Path):
-    """``eha run`` starts the recorder too; its report of the bag equals ``eha sim``."""
+@pytest.mark.parametrize('extra, delay, seed',
+                         [((), 1, 0), (('--delay', '2', '--seed', '4'), 2, 4)],
+                         ids=['defaults', 'delay-2-seed-4'])
+def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: Path, extra,
+                                                                     delay, seed):
+    """``eha run`` starts the recorder too; its report of the bag equals ``eha sim``, with
+    the run's overrides (stored in the bag) applied."""
     import json
     import subprocess
     import sys
@@ -146,7 +151,7 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     bag = tmp_path / 'bag'
     p = subprocess.run(
         [sys.executable, '-m', 'eha_control.cli', 'run', '--mode', 'lockstep', '--duration',
-         '0.5', '--bag', str(bag), '--json'], env=env, capture_output=True, text=True,
+         '0.5', '--bag', str(bag), '--json', *extra], env=env, capture_output=True, text=True,
         timeout=150, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     result = json.loads(p.stdout)
@@ -159,7 +164,12 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     assert m['gaps']['missing_samples'] == 0, (m['gaps'], m['message_counts'], info)
     assert m['gaps']['samples_without_command'] == 0, (m['gaps'], m['message_counts'], info)
     assert m['gaps']['duplicate_samples'] == 0, (m['gaps'], m['message_counts'], info)
-    offline = simulate(load_params(config_path('eha.yaml')), 0.5, delay=1).metrics
+    values = load_params(config_path('eha.yaml'))
+    values['eha_sim']['seed'] = seed
+    values['eha_controller']['delay_comp'] = delay
+    offline = simulate(values, 0.5, delay=delay).metrics
+    if extra:
+        assert 'eha_sim.command_delay=2' in m['params_source'], m['params_source']
     assert m['samples'] == offline['samples']
     assert m['rms_e1_m'] == pytest.approx(offline['rms_e1_m'], rel=1e-6)
     assert m['peak_abs_u_A'] == pytest.approx(offline['peak_abs_u_A'], rel=1e-6)

@@ -36,7 +36,8 @@ def _store():
 
 def write_run_bag(path: Path, res, *, mode: str = 'lockstep', drop: set[int] = frozenset(),
                   late: set[int] = frozenset(), chunk_bytes: int = 1 << 16,
-                  params_file: Path | None = None, ns: str = '') -> Path:
+                  params_file: Path | None = None, ns: str = '',
+                  latency_ns: dict[int, int] | None = None, overrides: str = '') -> Path:
     """Write ``res`` (an ``offline.SimResult``) as the nodes would publish it."""
     store = _store()
     T = store.types
@@ -52,6 +53,8 @@ def write_run_bag(path: Path, res, *, mode: str = 'lockstep', drop: set[int] = f
 
     custom = {'eha.params_yaml': params_file.read_text(),
               'eha.params_file': str(params_file)} if params_file else {}
+    if overrides:
+        custom['eha.overrides'] = overrides
     w = BagWriter(path, chunk_bytes=chunk_bytes, custom_data=custom)
     q = [contract_qos(True, 10, False)]
     conns = {n: w.add_topic(f'{ns}/{n}', JS, q) for n in (
@@ -78,7 +81,7 @@ def write_run_bag(path: Path, res, *, mode: str = 'lockstep', drop: set[int] = f
             w.write(conns[C.GROUND_TRUTH.name], rx + 1000, js(
                 st, [n for n, _ in C.GROUND_TRUTH_SIGNALS],
                 [x[0], x[1], x[2], res.mL[k], res.tau[k]]))
-        lat = 3 * dt if k in late else 200_000
+        lat = 3 * dt if k in late else (latency_ns or {}).get(k, 200_000)
         sig = [res.x[k][0] - res.ref[k][0], res.ref[k][0], res.mL_hat[k], res.tau_hat[k], 0.0,
                res.u[k]]
         w.write(conns[C.CONTROLLER_STATE.name], rx + lat,
@@ -133,6 +136,26 @@ def test_realtime_bag_with_holes_and_late_commands(tmp_path: Path, run):
     assert m['params_source'].startswith('package defaults')
     assert (tmp_path / 'out' / 'metrics.json').is_file()
     assert m['rms_e1_m'] == pytest.approx(res.metrics['rms_e1_m'], rel=0.05)
+
+
+def test_the_runs_overrides_stored_in_the_bag_apply(tmp_path: Path, run):
+    """``eha run --delay 2 --set ...`` records its overrides beside the params file; the
+    report applies them: late means later than command_delay periods, limits as run."""
+    res, _ = run
+    bag = write_run_bag(tmp_path / 'rt2', res, mode='realtime', late={200, 201},
+                        latency_ns={300: 1_500_000, 301: 1_500_000},
+                        params_file=config_path('eha.yaml'),
+                        overrides='eha_sim.command_delay=2;eha_sim.i_max=0.04;'
+                                  'eha_sim.command_timeout=0.01;eha_sim.no_such=1')
+    m = report.write_report(bag, tmp_path / 'out')
+    assert m['gaps']['late_threshold_s'] == pytest.approx(2e-3)
+    assert m['gaps']['late_commands'] == 2  # 3 ms late, not the 1.5 ms ones
+    src = m['params_source']
+    assert "the run's overrides eha_sim.command_delay=2, eha_sim.i_max=0.04" in src, src
+    assert "override 'eha_sim.no_such=1' not applied" in src, src
+    one = write_run_bag(tmp_path / 'rt1', res, mode='realtime', late={200, 201},
+                        latency_ns={300: 1_500_000, 301: 1_500_000})
+    assert report.write_report(one, tmp_path / 'out1')['gaps']['late_commands'] == 4
 
 
 def test_hardware_bag_has_no_ground_truth_panels(tmp_path: Path, run, monkeypatch):
