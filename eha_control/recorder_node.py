@@ -22,7 +22,16 @@ Parameters (all read-only: they apply at start-up):
 * ``topics`` — contract topic names to record; empty = all of them.
 * ``params_file`` — the run's params YAML, stored in the bag's ``custom_data``
   (``eha.params_yaml``) so ``eha report`` knows the limits the run used.
+* ``overrides`` — the run's ``NODE.PARAM=VALUE`` overrides, ``;``-separated, stored beside
+  the params file (``eha.overrides``).
 * ``stop_after_s`` — stop and close after this long (0 = until SIGINT/SIGTERM) [s].
+
+Start-up: the sim publishes sample 0 only once it counts the recorder's ``sim/ground_truth``
+subscription (``eha_sim.wait_for_subscribers``), but it cannot see the recorder's readers of
+the controller's topics, and a lockstep run of 500 samples can be over before discovery has
+matched them.  So the recorder subscribes to ``sim/ground_truth`` last: once every loop topic
+(``LOOP_TOPICS``) it records has a publisher matched for ``_MATCH_SETTLE_S``, or after
+``match_timeout_s`` (default 10 s: a plant without some of them), and says which.
 """
 
 from __future__ import annotations
@@ -42,9 +51,16 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from eha_control.bag import BagError, BagWriter, contract_qos
+from eha_msgs_py import contract as C
 from eha_msgs_py.contract import TOPICS, Topic
 
-__all__ = ['RecorderNode', 'default_bag_dir', 'main']
+__all__ = ['LOOP_TOPICS', 'RecorderNode', 'default_bag_dir', 'main']
+
+#: topics whose publishers the recorder waits for before subscribing to sim/ground_truth
+LOOP_TOPICS = (C.JOINT_STATES.name, C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name,
+               C.CONTROLLER_STATE.name, C.REFERENCE.name)
+_MATCH_SETTLE_S = 0.2
+_MATCH_TIMEOUT_S = 10.0
 
 
 def default_bag_dir(root: str | Path = 'bags') -> Path:
@@ -85,13 +101,18 @@ class RecorderNode(Node):
             description="the run's NODE.PARAM=VALUE overrides on top of params_file, separated "
             "by ';' (eha run --set/--case/--seed/--delay), stored in the bag's custom_data",
             **ro))
+        self.declare_parameter('match_timeout_s', _MATCH_TIMEOUT_S, ParameterDescriptor(
+            description='subscribe to sim/ground_truth after this long even if a loop topic '
+            'has no publisher yet [s] (see the module doc, start-up)',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=600.0)], **ro))
         self.declare_parameter('stop_after_s', 0.0, ParameterDescriptor(
             description='stop and close after this long; 0 = until SIGINT/SIGTERM [s]',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0e6)], **ro))
 
         p = {n: self.get_parameter(n).value for n in (
             'output_dir', 'chunk_bytes', 'flush_period_s', 'queue_depth', 'topics',
-            'params_file', 'overrides', 'stop_after_s')}
+            'params_file', 'overrides', 'match_timeout_s', 'stop_after_s')}
+        self._match_timeout_s = float(p['match_timeout_s'])
         self.stop_after_s = float(p['stop_after_s'])
         wanted = [t for t in (p['topics'] or []) if t]
         known = {t.name: t for t in TOPICS}
@@ -125,13 +146,19 @@ class RecorderNode(Node):
         clock = self.get_clock()
         self._now = (lambda: clock.now().nanoseconds) if sim else time.time_ns
         self._subs = []
-        depth = int(p['queue_depth'])
+        self._depth = int(p['queue_depth'])
+        self._loop_subs: dict[str, Any] = {}
+        self._deferred = [t for t in self.topics if t.name == C.GROUND_TRUTH.name]
         for topic in self.topics:
-            qos = topic.qos()
-            qos.depth = max(qos.depth, depth)
-            sub = self.create_subscription(topic.type, topic.name, self._callback(topic), qos,
-                                           raw=True)
-            self._subs.append(sub)
+            if topic not in self._deferred:
+                sub = self._subscribe(topic)
+                if topic.name in LOOP_TOPICS:
+                    self._loop_subs[topic.name] = sub
+        self._matched_since: float | None = None
+        self._match_t0 = time.monotonic()
+        self._match_timer = (self.create_timer(0.05, self._check_matched,
+                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
+                             if self._deferred else None)
         # steady clock: the flush must not depend on /clock (use_sim_time) ever arriving
         self._flush_timer = self.create_timer(float(p['flush_period_s']), self.bag.flush,
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -139,6 +166,41 @@ class RecorderNode(Node):
         self.get_logger().info(
             f'recording {len(self.topics)} topics to {out} (chunk {p["chunk_bytes"]} B, '
             f'flush every {p["flush_period_s"]} s)')
+
+    def _subscribe(self, topic: Topic) -> Any:
+        qos = topic.qos()
+        qos.depth = max(qos.depth, self._depth)
+        sub = self.create_subscription(topic.type, topic.name, self._callback(topic), qos,
+                                       raw=True)
+        self._subs.append(sub)
+        return sub
+
+    def _check_matched(self) -> None:
+        """Subscribe to the deferred topics (sim/ground_truth) once the loop topics have
+        publishers, or after the timeout."""
+        if not self._deferred:
+            return
+        now = time.monotonic()
+        missing = [n for n, s in self._loop_subs.items() if s.get_publisher_count() < 1]
+        if missing:
+            self._matched_since = None
+            if now - self._match_t0 < self._match_timeout_s:
+                return
+            why = (f'after {self._match_timeout_s:g} s without a publisher on '
+                   f'{", ".join(missing)}')
+        else:
+            if self._matched_since is None:
+                self._matched_since = now
+            if now - self._matched_since < _MATCH_SETTLE_S:
+                return
+            why = f'all {len(self._loop_subs)} loop topics matched'
+        deferred, self._deferred = self._deferred, []
+        if self._match_timer is not None:
+            self._match_timer.cancel()  # (not destroyed inside its own callback)
+        for topic in deferred:
+            self._subscribe(topic)
+        self.get_logger().info(f'subscribed to {", ".join(t.name for t in deferred)} '
+                               f'({why}, {now - self._match_t0:.2f} s after start)')
 
     def _callback(self, topic: Topic) -> Any:
         bag, now = self.bag, self._now

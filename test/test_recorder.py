@@ -151,7 +151,8 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     bag = tmp_path / 'bag'
     p = subprocess.run(
         [sys.executable, '-m', 'eha_control.cli', 'run', '--mode', 'lockstep', '--duration',
-         '0.5', '--bag', str(bag), '--json', *extra], env=env, capture_output=True, text=True,
+         '0.5', '--bag', str(bag), '--json', '--log-dir', str(tmp_path / 'logs'), *extra],
+        env=env, capture_output=True, text=True,
         timeout=150, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     result = json.loads(p.stdout)
@@ -173,6 +174,25 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     assert m['samples'] == offline['samples']
     assert m['rms_e1_m'] == pytest.approx(offline['rms_e1_m'], rel=1e-6)
     assert m['peak_abs_u_A'] == pytest.approx(offline['peak_abs_u_A'], rel=1e-6)
+    log = (tmp_path / 'logs' / 'eha_recorder.log').read_text()
+    assert 'subscribed to sim/ground_truth (all 5 loop topics matched' in log, log[-2000:]
+
+
+def test_ground_truth_subscription_waits_for_the_loop_topics_then_times_out(tmp_path: Path):
+    """Alone (no loop publishers) the recorder holds its sim/ground_truth subscription back
+    until ``match_timeout_s`` and says which topics had no publisher; it then records."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
+                          '-p', f'output_dir:={tmp_path / "bag"}', '-p', 'match_timeout_s:=0.5',
+                          '-p', 'stop_after_s:=1.5'], env=ros_env(free_domain()),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 0, out
+    line = next(ln for ln in out.splitlines() if 'subscribed to sim/ground_truth' in ln)
+    assert 'after 0.5 s without a publisher on joint_states, valve_command' in line, line
+    assert (tmp_path / 'bag' / 'metadata.yaml').is_file()
 
 
 @pytest.mark.parametrize('param, text', [
