@@ -59,7 +59,7 @@ __all__ = ['LOOP_TOPICS', 'RecorderNode', 'default_bag_dir', 'main']
 #: topics whose publishers the recorder waits for before subscribing to sim/ground_truth
 LOOP_TOPICS = (C.JOINT_STATES.name, C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name,
                C.CONTROLLER_STATE.name, C.REFERENCE.name)
-_MATCH_SETTLE_S = 0.2
+_MATCH_SETTLE_S = 0.5  #: as bringup.Monitor: time for the writers to discover our readers too
 _MATCH_TIMEOUT_S = 10.0
 
 
