@@ -72,6 +72,7 @@ _RUN_OWNED = {
     'eha_sim.duration': 'use --duration',
     'eha_sim.summary_file': 'it reads the sim summary from its log directory',
     'eha_sim.wait_for_subscribers': 'it counts its monitor and the recorder',
+    'eha_controller.wait_for_subscribers': 'it counts its monitor and the recorder',
     'eha_sim.use_sim_time': 'use --mode',
     'eha_controller.use_sim_time': 'use --mode',
     'eha_reference.use_sim_time': 'use --mode',
@@ -95,12 +96,15 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
                   summary_file: Path, monitors: int = 1, record: Path | None = None,
                   params_file: Path | None = None, plant: str = 'sim',
                   device_port: int = 47800, one_process: bool = False,
-                  realtime_priority: int = 0) -> list[ProcessSpec]:
+                  realtime_priority: int = 0, expect_samples: int = 0) -> list[ProcessSpec]:
     """The node processes; ``overrides`` are the values given on the command line.
 
     ``plant='emulator'``: the plant side is the UDP driver node (named ``eha_sim``, so the
     file's ``eha_sim`` section and ``--set eha_sim.*`` reach it) talking to ``eha_emulator``
     on ``device_port`` (the emulator runs the plant model of the same section).
+
+    ``expect_samples``: what the recorder waits for on stop (``joint_states`` samples; 0:
+    unknown).
 
     ``one_process``: the three nodes run in one ``eha_composed`` process (one executor;
     ``eha_control.composed``); its command line carries every node's ``-p node:name:=``
@@ -132,11 +136,15 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
                  for n in sorted(overrides) for k, v in sorted(overrides[n].items())]
         specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
                                  recording.RECORDER_MODULE,
-                                 recording.recorder_args(record, params_file, texts),
+                                 recording.recorder_args(record, params_file, texts,
+                                                         expect_samples),
                                  subscribes_ground_truth=True))
         watchers += 1
     # --- end eha_recorder
     sim = specs[0]
+    # the controller answers no sample before the same observers see its controller_state
+    ctrl = next(s for s in specs if s.name == 'eha_controller')
+    ctrl.ros_args += ros_arg('eha_controller', 'wait_for_subscribers', watchers)
     if one_process:  # the node specs become one process (their -p values are node-prefixed)
         from eha_control.composed import COMPOSED_NODES
 
@@ -397,6 +405,19 @@ def _cpu_s(pid: int) -> float | None:
 
 
 def _stop(procs: dict[str, subprocess.Popen[bytes]]) -> None:
+    """End every process (SIGINT, then SIGTERM, then SIGKILL).  The recorder goes first,
+    while the nodes still run: a reliable reader that fell behind is repaired from the
+    writers' history, which ends with the writer, so the recorder drains (its own SIGINT
+    handling) before the publishers go."""
+    from eha_control.recording import RECORDER_NODE
+
+    first = {n: p for n, p in procs.items() if n == RECORDER_NODE}
+    if first:
+        _stop_all(first)
+    _stop_all({n: p for n, p in procs.items() if n not in first})
+
+
+def _stop_all(procs: dict[str, subprocess.Popen[bytes]]) -> None:
     for sig, wait in _STOP_SIGNALS:
         alive = [p for p in procs.values() if p.poll() is None]
         if not alive:
@@ -510,7 +531,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                           summary_file=summary_file, record=bag, params_file=params_file,
                           plant=opts.plant, device_port=_free_udp_port(),
                           one_process=opts.one_process,
-                          realtime_priority=0 if lockstep else opts.realtime_priority)
+                          realtime_priority=0 if lockstep else opts.realtime_priority,
+                          # lockstep publishes every planned sample exactly once
+                          expect_samples=int(round(opts.duration * rate)) + 1 if lockstep
+                          else 0)
     timeout = opts.timeout or (opts.duration + 60.0 if not lockstep
                                else 30.0 + 10.0 * opts.duration)
     print(f'eha run: {opts.mode}, plant {opts.plant}'

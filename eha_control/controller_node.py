@@ -141,9 +141,9 @@ class ControllerNode(Node):
         self.dropped = 0
         self.processed = 0
         self.pub_cmd = self.create_publisher(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
-                                             C.VALVE_COMMAND.qos())
+                                             C.VALVE_COMMAND.writer_qos())
         self.pub_state = self.create_publisher(C.CONTROLLER_STATE.type, C.CONTROLLER_STATE.name,
-                                               C.CONTROLLER_STATE.qos())
+                                               C.CONTROLLER_STATE.writer_qos())
         # raw subscriptions read by the contract's CDR readers: a 20-point preview costs
         # ~35 us that way instead of ~150 us as a Python message (same checks either way)
         self.sub_ref = self.create_subscription(C.REFERENCE.type, C.REFERENCE.name,
@@ -166,6 +166,7 @@ class ControllerNode(Node):
         self._cmd_w = C.CommandWriter(self.joint)
         self._sig_w = C.SignalsWriter(C.CONTROLLER_SIGNALS)
         self._cmd_data: bytes | None = None  #: the last valve_command sent (re-sent as is)
+        self._wait_subs = int(self.extra['wait_for_subscribers'])
         self._u_sent: float | None = None
         cfg = self.ctrl.cfg
         self.get_logger().info(
@@ -267,6 +268,14 @@ class ControllerNode(Node):
             self.refs.prune(self.last_stamp if self.last_stamp is not None else 0)
 
     def _on_state(self, data: bytes) -> None:
+        if self._wait_subs:  # start-up: the observers of controller_state first
+            if self.pub_state.get_subscription_count() < self._wait_subs:
+                if self.throttle('t6'):
+                    self.get_logger().info(
+                        f'waiting for {self._wait_subs} controller_state subscriptions '
+                        f'({self.pub_state.get_subscription_count()} so far)')
+                return
+            self._wait_subs = 0
         try:
             stamp, y1, y2, force = C.read_state_cdr(data, self.joint)
             if not self.lockstep:

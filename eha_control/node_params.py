@@ -67,6 +67,10 @@ CONTROLLER_EXTRAS = (
           1.0e-3, 10.0),
     Extra('max_future', 0.05, 'realtime: a joint_states stamp more than this ahead of the node '
           'clock is rejected [s]', 0.0, 10.0),
+    Extra('wait_for_subscribers', 0, 'answer no joint_states sample until this many '
+          'controller_state subscriptions (monitor, recorder) have matched, so they record '
+          'the run from its first command (the sim waits likewise for sim/ground_truth)',
+          0, 100),
     REALTIME_PRIORITY,
 )
 

@@ -24,6 +24,9 @@ Parameters (all read-only: they apply at start-up):
   (``eha.params_yaml``) so ``eha report`` knows the limits the run used.
 * ``overrides`` — the run's ``NODE.PARAM=VALUE`` overrides, ``;``-separated, stored beside
   the params file (``eha.overrides``).
+* ``expect_samples`` — on stop, keep draining (up to 4 s) until every per-sample topic holds
+  this many distinct samples (``eha run`` sets it in lockstep, where every planned sample is
+  published); 0: drain until 0.2 s without a message.
 * ``stop_after_s`` — stop and close after this long (0 = until SIGINT/SIGTERM) [s].
 
 Start-up: the sim publishes sample 0 only once it counts the recorder's ``sim/ground_truth``
@@ -59,6 +62,11 @@ __all__ = ['LOOP_TOPICS', 'RecorderNode', 'default_bag_dir', 'main']
 #: topics whose publishers the recorder waits for before subscribing to sim/ground_truth
 LOOP_TOPICS = (C.JOINT_STATES.name, C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name,
                C.CONTROLLER_STATE.name, C.REFERENCE.name)
+#: longest wait on stop for expect_samples (covers one Fast DDS heartbeat period, 3 s)
+EXPECT_DRAIN_S = 4.0
+#: the per-sample topics ``expect_samples`` counts, and how many samples fewer each carries
+EXPECT_TOPICS = {C.JOINT_STATES.name: 0, C.GROUND_TRUTH.name: 0, C.VALVE_COMMAND.name: 0,
+                 C.CONTROLLER_STATE.name: 0, C.APPLIED_CURRENT.name: 1}
 _MATCH_SETTLE_S = 0.5  #: as bringup.Monitor: time for the writers to discover our readers too
 _MATCH_TIMEOUT_S = 10.0
 
@@ -105,13 +113,20 @@ class RecorderNode(Node):
             description='subscribe to sim/ground_truth after this long even if a loop topic '
             'has no publisher yet [s] (see the module doc, start-up)',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=600.0)], **ro))
+        self.declare_parameter('expect_samples', 0, ParameterDescriptor(
+            description='on stop, keep draining (up to 4 s) until every per-sample topic '
+            'holds this many distinct samples; 0 = unknown (drain until 0.2 s quiet)',
+            integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)], **ro))
         self.declare_parameter('stop_after_s', 0.0, ParameterDescriptor(
             description='stop and close after this long; 0 = until SIGINT/SIGTERM [s]',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0e6)], **ro))
 
         p = {n: self.get_parameter(n).value for n in (
             'output_dir', 'chunk_bytes', 'flush_period_s', 'queue_depth', 'topics',
-            'params_file', 'overrides', 'match_timeout_s', 'stop_after_s')}
+            'params_file', 'overrides', 'match_timeout_s', 'expect_samples', 'stop_after_s')}
+        self.expect_samples = int(p['expect_samples'])
+        #: distinct stamps (raw sec + nsec) per per-sample topic, for ``expect_samples``
+        self._stamps: dict[str, set[bytes]] = {}
         self._match_timeout_s = float(p['match_timeout_s'])
         self.stop_after_s = float(p['stop_after_s'])
         wanted = [t for t in (p['topics'] or []) if t]
@@ -215,20 +230,44 @@ class RecorderNode(Node):
                 conn = bag.add_topic(name, topic.type_name, qos)
             bag.write(conn, t, data)
 
-        return cb
+        if topic.name not in EXPECT_TOPICS:
+            return cb
+        stamps = self._stamps.setdefault(topic.name, set())
+
+        def cb_sample(data: bytes) -> None:
+            cb(data)
+            stamps.add(bytes(data[4:12]))  # header.stamp, right after the CDR header
+
+        return cb_sample
+
+    def complete(self) -> bool:
+        """Every per-sample topic holds ``expect_samples`` distinct samples (less the ones
+        it has fewer of by design: no ``applied_current`` interval after the last sample)."""
+        n = self.expect_samples
+        return all(len(s) >= n - EXPECT_TOPICS[name] for name, s in self._stamps.items())
 
     def drain(self, executor: Any, stop: list[int], quiet_s: float = 0.2,
-              max_s: float = 1.0) -> None:
+              max_s: float = 1.0, expect_max_s: float = EXPECT_DRAIN_S) -> None:
         """Keep recording what is already on its way until ``quiet_s`` without a message
-        (at most ``max_s``; a second signal ends it at once)."""
-        t_end = time.monotonic() + max_s
-        last, quiet_since = sum(self.bag.counts.values()), time.monotonic()
-        while len(stop) < 2 and time.monotonic() < t_end and rclpy.ok():
+        (at most ``max_s``; a second signal ends it at once).
+
+        With ``expect_samples``, until every per-sample topic holds that many (at most
+        ``expect_max_s``): samples dropped on the way (a full transport queue while this
+        process lagged) are repaired from the writers' history, and for the last ones, with
+        no later sample to show the gap, only the writer's periodic heartbeat (3 s in Fast
+        DDS) starts the repair."""
+        t0 = time.monotonic()
+        last, quiet_since = sum(self.bag.counts.values()), t0
+        while len(stop) < 2 and rclpy.ok():
             executor.spin_once(timeout_sec=0.02)
+            now = time.monotonic()
             n = sum(self.bag.counts.values())
             if n != last:
-                last, quiet_since = n, time.monotonic()
-            elif time.monotonic() - quiet_since >= quiet_s:
+                last, quiet_since = n, now
+            complete = self.complete()
+            if now - t0 >= (max_s if complete else expect_max_s):
+                break
+            if complete and now - quiet_since >= quiet_s:
                 break
 
     def done(self) -> bool:

@@ -60,13 +60,15 @@ def bag_dir(opts: argparse.Namespace) -> Path | None:
 
 
 def recorder_args(bag: Path, params_file: Path | None,
-                  overrides: Sequence[str] = ()) -> list[str]:
+                  overrides: Sequence[str] = (), expect_samples: int = 0) -> list[str]:
     """ROS arguments for the recorder process (after ``--params-file FILE``); ``overrides``
     (``NODE.PARAM=VALUE``, as ``eha run --set`` takes them) go into the bag with the file."""
     args = ['-p', f'{RECORDER_NODE}:output_dir:={bag.resolve()}',
             '-p', f'{RECORDER_NODE}:use_sim_time:=false']
     if params_file is not None:
         args += ['-p', f'{RECORDER_NODE}:params_file:={Path(params_file).resolve()}']
+    if expect_samples:
+        args += ['-p', f'{RECORDER_NODE}:expect_samples:={int(expect_samples)}']
     if overrides:
         if any(';' in o for o in overrides):
             msg = f"an override with ';' cannot be stored in the bag: {list(overrides)}"

@@ -60,7 +60,8 @@ class ReferenceNode(Node):
         self.epoch_ns: int | None = 0 if self.lockstep else None
         self.last_j = -1
         guard_live_changes(self, SECTION, self._apply)
-        self.pub = self.create_publisher(C.REFERENCE.type, C.REFERENCE.name, C.REFERENCE.qos())
+        self.pub = self.create_publisher(C.REFERENCE.type, C.REFERENCE.name,
+                                         C.REFERENCE.writer_qos())
         self._alloc(v['preview'])
         self.published = 0
         self.pub_diag = self.create_publisher(C.DIAGNOSTICS.type, C.DIAGNOSTICS.name,

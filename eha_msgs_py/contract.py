@@ -91,18 +91,29 @@ class Topic:
         mod = self.type.__module__.split('.')[0]
         return f'{mod}/msg/{self.type.__name__}'
 
-    def qos(self) -> Any:
-        """The rclpy ``QoSProfile`` for this topic (publishers and subscribers use the same)."""
+    def qos(self, depth: int | None = None) -> Any:
+        """The rclpy ``QoSProfile`` for this topic (subscribers; publishers take
+        ``writer_qos``, the same but for the history depth)."""
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         return QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
-            depth=self.depth,
+            depth=self.depth if depth is None else depth,
             reliability=ReliabilityPolicy.RELIABLE if self.reliable
             else ReliabilityPolicy.BEST_EFFORT,
             durability=DurabilityPolicy.TRANSIENT_LOCAL if self.transient_local
             else DurabilityPolicy.VOLATILE,
         )
+
+    def writer_qos(self) -> Any:
+        """``qos()`` with a writer history of at least ``WRITER_DEPTH`` samples.
+
+        A reliable writer repairs a reader that fell behind only from its own history:
+        with the control topics' depth of 10, a recorder that stalls 3 ms in a 3.5 k
+        samples/s lockstep run loses samples.  History depth is not part of QoS matching,
+        and each reader still keeps only its own depth (the controller the newest 10
+        states), so the deep writer history costs the loop nothing."""
+        return self.qos(max(self.depth, WRITER_DEPTH) if self.reliable else self.depth)
 
     @property
     def qos_text(self) -> str:
@@ -135,6 +146,8 @@ GROUND_TRUTH_SIGNALS: tuple[tuple[str, str], ...] = (
 #: through reliable re-sends instead of losing samples.  The control topics stay shallow: a
 #: stale state or command is worse than none.
 OBSERVATION_DEPTH = 1000
+#: Writer history of every reliable topic (``Topic.writer_qos``): 1 s at 1 kHz
+WRITER_DEPTH = 1000
 
 JOINT_STATES = Topic(
     'joint_states', JointState, 'plant (sim or driver)',

@@ -162,15 +162,15 @@ class PlantNode(Node):
         guard_live_changes(self, SECTION, self._apply)
 
         self.pub_state = self.create_publisher(C.JOINT_STATES.type, C.JOINT_STATES.name,
-                                               C.JOINT_STATES.qos())
+                                               C.JOINT_STATES.writer_qos())
         self.pub_truth = self.create_publisher(C.GROUND_TRUTH.type, C.GROUND_TRUTH.name,
-                                               C.GROUND_TRUTH.qos())
+                                               C.GROUND_TRUTH.writer_qos())
         self.pub_diag = self.create_publisher(C.DIAGNOSTICS.type, C.DIAGNOSTICS.name,
                                               C.DIAGNOSTICS.qos())
         self.pub_clock = (self.create_publisher(C.CLOCK.type, C.CLOCK.name, C.CLOCK.qos())
                           if self.lockstep else None)
         self.pub_applied = self.create_publisher(
-            C.APPLIED_CURRENT.type, C.APPLIED_CURRENT.name, C.APPLIED_CURRENT.qos())
+            C.APPLIED_CURRENT.type, C.APPLIED_CURRENT.name, C.APPLIED_CURRENT.writer_qos())
         if self.lockstep:
             self._own_clock()
         # raw: the contract's CDR reader takes the command (no Python message built), and

@@ -174,6 +174,10 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     assert m['samples'] == offline['samples']
     assert m['rms_e1_m'] == pytest.approx(offline['rms_e1_m'], rel=1e-6)
     assert m['peak_abs_u_A'] == pytest.approx(offline['peak_abs_u_A'], rel=1e-6)
+    # every per-sample topic complete, to the end of the run (the recorder is stopped first
+    # and drains until it holds expect_samples of each)
+    for topic in ('/joint_states', '/sim/ground_truth', '/controller_state', '/valve_command'):
+        assert m['message_counts'][topic] >= offline['samples'], (topic, m['message_counts'])
     log = (tmp_path / 'logs' / 'eha_recorder.log').read_text()
     assert 'subscribed to sim/ground_truth (all 5 loop topics matched' in log, log[-2000:]
 
