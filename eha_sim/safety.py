@@ -13,7 +13,10 @@ current to write to the valve.  In this order:
    e-stop input is no longer asserted).
 3. **command watchdog** (steady clock, judged by *receipt* time, fed by ``command_received``):
    no valid command for ``command_timeout_s`` -> ``safe_current`` (default 0 A), latched until
-   a valid command arrives again.  Armed by the first valid command (before it: 0 A).
+   a valid command *answering a sample at or after the trip* arrives (``sample_ns``): a
+   command the controller sent before it, taken from the queue after the trip (a stalled
+   plant process, or a dead controller's last messages), proves nothing about the controller
+   now and does not clear it.  Armed by the first valid command (before it: 0 A).
 4. **current saturation** at +-``i_max``.
 5. **position soft limits**: at or beyond ``position_max`` (``position_min``) a current that
    drives further out (u > 0, resp. u < 0) is refused (0 A); currents back inside pass.
@@ -47,7 +50,8 @@ class SafetyConfig:
 #: nodes declare them (``eha_sim.sim_node.EXTRAS``), the README ("Bring up your own actuator") explains them
 SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
     ('command_timeout', 0.005, 'command watchdog [s]: no valid valve_command received for '
-     'this long (steady clock) -> safe_current, latched until commands resume', 1.0e-4, 10.0),
+     'this long (steady clock) -> safe_current, latched until a command answers a sample '
+     'published at or after the trip', 1.0e-4, 10.0),
     ('safe_current', 0.0, 'current held while the watchdog is tripped [A] (|.| <= i_max)',
      -1.0, 1.0),
     ('position_min', -0.045, 'position soft limit [m]: at or below it a current driving '
@@ -71,6 +75,7 @@ class Counters:
     velocity_limited: int = 0
     watchdog_trips: int = 0  #: transitions into the tripped state
     watchdog_samples: int = 0  #: samples written at safe_current
+    stale_after_trip: int = 0  #: commands for samples before a trip, taken after it (ignored)
     estop_samples: int = 0
     fault_samples: int = 0
     driver_faults: int = 0
@@ -93,6 +98,7 @@ class SafetyLayer:
         self.last_rx_ns: int | None = None  #: steady time of the last valid command
         self.tripped = False
         self.trip_ns: int | None = None  #: when the watchdog last tripped
+        self.trip_sample_ns: int | None = None  #: the sample being written then (its stamp)
         self.last_trip_latency_s: float | None = None  #: trip time - last receipt
         self.estopped = False
         self.estop_asserted = False
@@ -101,12 +107,19 @@ class SafetyLayer:
         self.flags = ''  #: what limited the last sample ('' = passed through)
 
     # -- inputs ----------------------------------------------------------------------
-    def command_received(self, now_ns: int) -> bool:
-        """A valid command arrived (steady clock); True if this ends a watchdog trip."""
-        self.last_rx_ns = now_ns
+    def command_received(self, now_ns: int, sample_ns: int | None = None) -> bool:
+        """A valid command arrived (steady clock ``now_ns``) for the sample stamped
+        ``sample_ns``; True if this ends a watchdog trip.  While tripped, a command for a
+        sample before the trip's (sent before it) changes nothing and returns False."""
         if self.tripped:
+            trip = self.trip_sample_ns
+            if sample_ns is not None and trip is not None and sample_ns < trip:
+                self.counters.stale_after_trip += 1
+                return False
+            self.last_rx_ns = now_ns
             self.tripped = False
             return True
+        self.last_rx_ns = now_ns
         return False
 
     def reject(self, reason: str) -> int:
@@ -150,8 +163,10 @@ class SafetyLayer:
         return True
 
     # -- the sample ------------------------------------------------------------------
-    def apply(self, u: float, x1: float, x2: float, now_ns: int) -> float:
-        """Current to write for this sample (see the module doc for the order)."""
+    def apply(self, u: float, x1: float, x2: float, now_ns: int,
+              sample_ns: int | None = None) -> float:
+        """Current to write for the sample stamped ``sample_ns`` (the newest one published;
+        see the module doc for the order)."""
         cfg, c = self.cfg, self.counters
         c.written += 1
         if self.fault_text is not None:
@@ -171,6 +186,7 @@ class SafetyLayer:
                 if not self.tripped:
                     self.tripped = True
                     self.trip_ns = now_ns
+                    self.trip_sample_ns = sample_ns
                     self.last_trip_latency_s = (now_ns - self.last_rx_ns) * 1e-9
                     c.watchdog_trips += 1
                 c.watchdog_samples += 1

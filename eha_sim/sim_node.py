@@ -418,12 +418,13 @@ class PlantNode(Node):
             sl.counters.fault_samples += 1
             a = 0.0
         else:
-            a = sl.apply(u, r.x1, r.x2, time.monotonic_ns())
+            a = sl.apply(u, r.x1, r.x2, time.monotonic_ns(),
+                         self.epoch_ns + self.k * self.dt_ns)
         if sl.counters.watchdog_trips != trips and self.throttle('wd'):  # (all counted)
             self.get_logger().warning(
                 f'watchdog: no valid valve_command for {sl.last_trip_latency_s * 1e3:.2f} ms '
                 f'(> {sl.cfg.command_timeout_s * 1e3:g} ms) at sample {self.k}: '
-                f'{sl.cfg.safe_current:g} A until commands resume')
+                f'{sl.cfg.safe_current:g} A until a command answers sample {self.k} or later')
         self.applied = a
         try:
             self.driver.write(a)
@@ -541,7 +542,7 @@ class PlantNode(Node):
             self._reject('stale', f'stamp of sample {j}, {self.k - j} samples old '
                          f'(> max_command_age)')
             return
-        if not self.lockstep and self.safety.command_received(now) and self.throttle('wd2'):
+        if not self.lockstep and self.safety.command_received(now, stamp) and self.throttle('wd2'):
             self.get_logger().info(f'valve_command resumed (sample {j}): watchdog cleared '
                                    f'({self.safety.counters.watchdog_trips} trips so far)')
         if self.lockstep and (j in self._cmds or j < self.k - self.delay):

@@ -83,6 +83,29 @@ def test_safety_layer_rules():
     assert s.status()['rejected_total'] == 2
 
 
+def test_watchdog_trip_cleared_only_by_a_command_after_it():
+    """A command the controller sent before the trip, taken from the queue after it (a dead
+    controller's last messages, or the plant process's own stall), does not clear the trip;
+    one answering the trip's sample or a later one does."""
+    ms = 1_000_000
+    s = _layer()
+    assert s.command_received(0, 100 * ms) is False  # armed
+    assert s.apply(0.01, 0.0, 0.0, 1 * ms, 101 * ms) == 0.01
+    assert s.apply(0.01, 0.0, 0.0, 7 * ms, 107 * ms) == 0.0 and s.tripped
+    assert s.trip_sample_ns == 107 * ms
+    for late in (101, 104, 106):  # queued before the trip, taken after it
+        assert s.command_received(8 * ms, late * ms) is False
+    assert s.tripped and s.counters.stale_after_trip == 3
+    assert s.apply(0.01, 0.0, 0.0, 8 * ms, 108 * ms) == 0.0
+    assert s.counters.watchdog_trips == 1 and s.last_rx_ns == 0  # still the same trip
+    assert s.command_received(9 * ms, 107 * ms) is True  # answers the trip's sample
+    assert not s.tripped and s.last_rx_ns == 9 * ms
+    assert s.apply(0.01, 0.0, 0.0, 9 * ms, 109 * ms) == 0.01
+    # not tripped: any valid command feeds the watchdog (order is the node's business)
+    assert s.command_received(10 * ms, 105 * ms) is False and s.last_rx_ns == 10 * ms
+    assert s.status()['stale_after_trip'] == 3
+
+
 def test_safe_hold_current_and_lockstep_without_watchdog():
     s = _layer(safe_current=-0.002)
     s.command_received(0)

@@ -1,7 +1,13 @@
 """Command watchdog in real processes: ``eha run`` (realtime, recording) with the controller
 killed by SIGKILL mid-run.  From the bag: the plant applies 0 A within 6 ms of the last command
 it received (+ the tick granularity), latched to the end; the position drift stays bounded;
-``eha run`` keeps the plant and the recorder running, names the dead node, exits 1."""
+``eha run`` keeps the plant and the recorder running, names the dead node, exits 1.
+
+``plant_frozen``: the plant process is SIGSTOPped 5 ms before the kill and continued 30 ms
+after it, so the dead controller's last commands sit in its queue while the watchdog's
+timeout passes.  Whether the first tick or those commands are taken first is up to the
+executor; either way the trip must latch (a command sent before a trip does not clear it;
+a CI run caught the current coming back for one sample when it did)."""
 
 from __future__ import annotations
 
@@ -42,7 +48,8 @@ def _bag_messages(bag, topics):
     return out
 
 
-def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path):
+@pytest.mark.parametrize('plant_frozen', [False, True], ids=['kill', 'kill_plant_frozen'])
+def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_frozen):
     values = params_with(STABLE_SETS + ('eha_sim.seed=5', 'eha_reference.profile=step'))
     pf = write_params(tmp_path / 'p.yaml', values)
     bag = tmp_path / 'bag'
@@ -65,10 +72,18 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path):
             if got and float(got.group(1)) >= 0.5:
                 break
         time.sleep(0.7)  # the step is done (0.2-0.5 s): holding 10 mm against the load
-        ctrl = [pid for pid, c in children(proc.pid).items() if 'controller_node' in c]
-        assert len(ctrl) == 1, (children(proc.pid), seen)
+        kids = children(proc.pid)
+        ctrl = [pid for pid, c in kids.items() if 'controller_node' in c]
+        sim = [pid for pid, c in kids.items() if 'sim_node' in c]
+        assert len(ctrl) == 1 and len(sim) == 1, (kids, seen)
+        if plant_frozen:
+            os.kill(sim[0], signal.SIGSTOP)
+            time.sleep(0.005)
         os.kill(ctrl[0], signal.SIGKILL)
         killed_at = time.time_ns()
+        if plant_frozen:
+            time.sleep(0.030)
+            os.kill(sim[0], signal.SIGCONT)
         out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -112,7 +127,12 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path):
                       'zero_after_last_stamp_s': (t_zero - last_stamp) * 1e-9,
                       'max_tick_lateness_s': summary['max_tick_lateness_s'],
                       'samples_after_last_command_before_zero': zero[0],
-                      'drift_m': drift, 'held_s': held_s}))
+                      'drift_m': drift, 'held_s': held_s,
+                      'stale_after_trip': summary['stale_after_trip'],
+                      'watchdog_trips': summary['watchdog_trips']}))
+    if plant_frozen:  # latched (above); the trip latency depends on which came first
+        assert held_s > 1.0 and drift < 1e-3, (held_s, drift)
+        return
     # at the plant (steady clock): the timeout, plus up to one tick, plus however late that
     # tick ran (a VM stall of the plant process itself shows up here, not as an early trip)
     assert sim_latency is not None and 0.005 <= sim_latency
