@@ -137,6 +137,7 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     # tick ran (a VM stall of the plant process itself shows up here, not as an early trip)
     assert sim_latency is not None and 0.005 <= sim_latency
     assert sim_latency <= 0.0065 + summary['max_tick_lateness_s'] + 0.004, summary
-    assert latency_s < 0.006 + 0.004, latency_s
+    # (a plant tick late by a stall also takes the last command late: its lateness is slack)
+    assert latency_s < 0.006 + 0.004 + summary['max_tick_lateness_s'], (latency_s, summary)
     assert held_s > 1.0
     assert drift < 1e-3, drift  # valve closed: the oil column holds the load (leakage only)
