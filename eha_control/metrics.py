@@ -45,6 +45,11 @@ def compute_metrics(
     ``stable`` is false if the state diverged (non-finite, left the position range) before
     ``duration``, or if the commanded current reached the limit ``i_max`` in the last half
     of the run (a loop that lives on the current limit has lost control).
+
+    ``mL_settle_s`` judges every sample of the raw estimate, so with sensor noise it comes
+    late or never (at 1 kHz the noise on mL_hat is several N against a 5 % band of 4.9 N);
+    ``mL_error_mean_N`` and ``mL_error_std_N`` (of mL_hat - mL over the last half of the
+    run) separate the estimate's bias from its noise.
     """
     e1 = x1 - x1d
     after = t >= TRANSIENT_S
@@ -66,10 +71,16 @@ def compute_metrics(
         'rms_u_A': float(np.sqrt(np.mean(u**2))) if finite and u.size else None,
         'saturation_s': float(np.count_nonzero(at_limit) * dt),
         'mL_settle_s': None,
+        'mL_error_mean_N': None,
+        'mL_error_std_N': None,
         'stable': bool(stable),
         'duration_s': float(t[-1]) if len(t) else 0.0,
         'samples': len(t),
     }
     if mL is not None and mL_hat is not None and finite:
         out['mL_settle_s'] = settle_time(t, mL_hat, mL)
+        err = (mL_hat - mL)[late]
+        if err.size and np.all(np.isfinite(err)):
+            out['mL_error_mean_N'] = float(np.mean(err))
+            out['mL_error_std_N'] = float(np.std(err))
     return out

@@ -389,6 +389,9 @@ def _title(path: Path, m: dict[str, Any]) -> str:
              f"saturated {m['saturation_s']:.3f} s"]
     if m.get('mL_settle_s') is not None:
         parts.append(f"mL settles {m['mL_settle_s']:.3f} s")
+    if m.get('mL_error_mean_N') is not None:
+        parts.append(f"mL_hat - mL {m['mL_error_mean_N']:+.1f} ± {m['mL_error_std_N']:.1f} N "
+                     '(last half)')
     gaps = m['gaps']
     late = (f", {gaps['late_commands']} late commands" if gaps['late_commands'] is not None
             else '')
@@ -477,6 +480,9 @@ def main(argv: list[str] | None = None) -> int:
                   f'{TRANSIENT_S:g} s), peak |u| {u * 1e3:.3f} mA, saturated '
                   f"{m['saturation_s']:.3f} s, mL settles at "
                   + (f"{m['mL_settle_s']:.3f} s" if m['mL_settle_s'] is not None else 'never'))
+        if m.get('mL_error_mean_N') is not None:
+            print(f"  mL_hat - mL over the last half: mean {m['mL_error_mean_N']:+.3f} N, "
+                  f"std {m['mL_error_std_N']:.3f} N")
         lr = m['loop_rate_hz']
         print(f"  loop {lr:.1f} Hz" if lr else '  loop rate n/a', end='')
         lat = m['latency_state_to_command_s']

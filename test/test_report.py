@@ -105,6 +105,9 @@ def test_lockstep_bag_gives_the_offline_metrics(tmp_path: Path, run):
         else:
             assert got == want, key
     assert m['mL_settle_s'] == res.metrics['mL_settle_s']
+    for key in ('mL_error_mean_N', 'mL_error_std_N'):
+        assert res.metrics[key] is not None
+        assert m[key] == pytest.approx(res.metrics[key], rel=1e-9, abs=1e-12), key
     assert m['mode'].startswith('lockstep')
     assert m['params_source'].startswith('bag custom_data')
     assert m['gaps']['missing_samples'] == 0
