@@ -593,15 +593,18 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                     lockstep or t_first is None or now - t_first >= opts.duration + 0.5):
                 break  # no plant, no samples: the run ends at its planned end
             if summary_file.exists():
-                # the sim is done; give the monitor a moment for the last messages
+                # the sim is done; give the monitor a moment for the last messages.  In
+                # realtime a sample whose tick came whole periods late was never published
+                # (the summary's missed_samples): the sim's own count is what can arrive
+                published = _published(summary_file, n_expected)
                 end = now + 2.0
-                while time.monotonic() < end and not monitor.caught_up(n_expected):
+                while time.monotonic() < end and not monitor.caught_up(published):
                     time.sleep(0.05)
-                if not monitor.caught_up(n_expected):
+                if not monitor.caught_up(published):
                     with monitor.lock:
                         seen, joined = monitor.truth_count, len(monitor.rows)
                     print(f'eha run: the monitor has {joined} joined samples of {seen} seen '
-                          f'({n_expected} published): metrics cover those only', file=err)
+                          f'({published} published): metrics cover those only', file=err)
                 time.sleep(0.2)
                 status = 'complete'
                 break
@@ -692,6 +695,15 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
 
 def _us(v: Any) -> str:
     return '-' if v is None else f'{v * 1e6:.0f}'
+
+
+def _published(summary_file: Path, planned: int) -> int:
+    """Samples the sim published (its summary's ``samples``: planned less the missed)."""
+    try:
+        n = json.loads(summary_file.read_text(encoding='utf-8')).get('samples')
+    except (OSError, ValueError):
+        return planned
+    return n if isinstance(n, int) and 0 <= n <= planned else planned
 
 
 def _metrics(monitor: Monitor, values: dict[str, dict[str, Any]], duration: float,

@@ -98,6 +98,13 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     summary = json.loads((logs / 'sim_summary.json').read_text())
     assert summary['done'] and summary['watchdog_trips'] >= 1
     assert summary['watchdog_tripped'] and summary['safety_state'] == 'watchdog'
+    # no controller_state after the kill, so the monitor never catches up and says so, with
+    # what the sim published: the planned samples less those a frozen plant never published
+    said = re.findall(r'of (\d+) seen \((\d+) published\)', err)
+    assert said, err[-3000:]
+    assert int(said[-1][1]) == summary['samples'], (said, summary)
+    if plant_frozen:
+        assert summary['missed_samples'] >= 20, summary
 
     m = _bag_messages(bag, [C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name, C.GROUND_TRUTH.name])
     cmds = m[C.VALVE_COMMAND.name]
