@@ -5,8 +5,11 @@ Phases (one invocation, every child process ended before it returns):
 * ``pure``: ``controller_step_us`` (median per-call time of ``Controller.step`` with the
   packaged ``config/eha.yaml``, fed the states, references of a recorded offline run),
   ``sim_step_us`` (one 1 ms ``Plant.advance``), ``offline_realtime_factor`` (``eha sim``'s
-  ``offline.simulate``: 2 s at 1 kHz, delay 1, simulated seconds per wall second) — all
-  in-process with ``time.perf_counter``, medians over many blocks;
+  ``offline.simulate``: 2 s at 1 kHz, delay 1, simulated seconds per wall second) — with
+  ``time.perf_counter``, medians over many blocks in each of ``PURE_PROCESSES`` fresh
+  interpreters, then the median over those (``pure_per_process`` has each one's figures:
+  one process's figure can sit 40 % above the others', from its memory layout or the
+  machine's neighbours, and stay there for the whole process);
 * ``executors``: a minimal 1 kHz ping/pong pair (two processes, ``sensor_msgs/JointState``,
   reliable depth 10) spun by the default ``SingleThreadedExecutor`` and by the
   ``EventsExecutor`` the nodes use, back to back in the same run: achieved rate, RTT and CPU
@@ -57,7 +60,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ['main', 'measure_pure', 'merge_runs']
+__all__ = ['PURE_PROCESSES', 'main', 'measure_pure', 'measure_pure_processes', 'merge_runs']
+
+PURE_PROCESSES = 5  #: fresh interpreters the pure figures are the median over
 
 _PROBE_MODULE = 'eha_control.bench'
 #: single: rclpy's default SingleThreadedExecutor; events: the EventsExecutor as the nodes
@@ -230,6 +235,26 @@ def measure_pure(repeats: int = 5) -> dict[str, Any]:
         'offline_wall_s': _r(wall, 4),
         'offline_samples': n,
     }
+
+
+def measure_pure_processes(n: int = PURE_PROCESSES) -> dict[str, Any]:
+    """``measure_pure`` in ``n`` fresh interpreters, one after the other: the median of every
+    figure, and each process's figures under ``pure_per_process``."""
+    root = str(Path(__file__).resolve().parents[1])  # this tree, also under PYTHONPATH A/B
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join([root] + [v for v in [env.get('PYTHONPATH')] if v])
+    code = 'import json; from eha_control.bench import measure_pure; ' \
+           'print(json.dumps(measure_pure()))'
+    runs = []
+    for _ in range(n):
+        out = subprocess.run([sys.executable, '-c', code], env=env, cwd=root, check=True,
+                             capture_output=True, text=True, timeout=300).stdout
+        runs.append(json.loads(out.strip().splitlines()[-1]))
+    merged = merge_runs(runs)
+    merged['pure_per_process'] = {k: [r[k] for r in runs] for k in
+                                  ('controller_step_us', 'sim_step_us',
+                                   'offline_realtime_factor')}
+    return merged
 
 
 # ---------------------------------------------------------------------------------------
@@ -687,8 +712,8 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     if opts.no_ros:
         skip |= set(_ROS_PHASES)
     if 'pure' not in skip:
-        _err('pure: controller step, plant step, offline 2 s')
-        r.update(measure_pure())
+        _err(f'pure: controller step, plant step, offline 2 s ({PURE_PROCESSES} processes)')
+        r.update(measure_pure_processes())
     if 'executors' not in skip:
         r['executors'] = measure_executors(min(opts.duration, 2.0))
     if 'realtime' not in skip:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -83,6 +84,9 @@ def test_bench_json(tmp_path):
     assert m['lockstep_nodes_only_samples_per_s_one_process'] > 100.0
 
     assert 0.0 < m['controller_step_us'] < 1000.0
+    per = m['pure_per_process']
+    assert len(per['controller_step_us']) == 5  # bench.PURE_PROCESSES
+    assert m['controller_step_us'] == statistics.median(per['controller_step_us'])
     assert 0.0 < m['sim_step_us'] < 1000.0
     assert m['offline_realtime_factor'] > 1.0
 
@@ -93,3 +97,14 @@ def test_bench_json(tmp_path):
     assert ex['cpu_ratio_single_over_events'] > 0.0
     assert set(m['targets']) >= {'realtime_0_lost', 'controller_step_le_3us'}
     assert m['bench_wall_s'] < 150.0
+
+
+def test_pure_figures_are_medians_over_fresh_processes():
+    from eha_control.bench import measure_pure_processes
+
+    m = measure_pure_processes(3)
+    for key in ('controller_step_us', 'sim_step_us', 'offline_realtime_factor'):
+        runs = m['pure_per_process'][key]
+        assert len(runs) == 3 and all(_num(v) and v > 0 for v in runs), runs
+        assert m[key] == statistics.median(runs), (key, runs)
+    assert m['offline_samples'] == 2001
