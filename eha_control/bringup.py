@@ -396,6 +396,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _cpu_now(procs: dict[str, subprocess.Popen]) -> dict[str, float | None]:
+    """CPU seconds so far of each node process and of this one (the monitor)."""
+    cpu = {n: _cpu_s(p.pid) for n, p in procs.items()}
+    cpu['eha_run'] = _cpu_s(os.getpid())
+    return cpu
+
+
 def _cpu_s(pid: int) -> float | None:
     try:
         fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
@@ -556,8 +563,9 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
     procs: dict[str, subprocess.Popen[bytes]] = {}
     died: dict[str, int | None] = {}  #: processes that ended before the run did
     logs: dict[str, Any] = {}
-    cpu: dict[str, float | None] = {}
+    cpu: dict[str, float | None] = {}  #: CPU time when the loop ended (the sim's summary)
     cpu0: dict[str, float | None] = {}  #: CPU time when the first sample arrived
+    wall: float | None = None  #: first sample to the loop's end [s]
     t_first: float | None = None
     status = 'incomplete'
     t_start = time.monotonic()
@@ -593,7 +601,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
                     lockstep or t_first is None or now - t_first >= opts.duration + 0.5):
                 break  # no plant, no samples: the run ends at its planned end
             if summary_file.exists():
-                # the sim is done; give the monitor a moment for the last messages.  In
+                # the sim is done: the loop's CPU and wall time end here, before the waits
+                # below (they once added 2.2 s of idle processes to a 5 s run's CPU window)
+                cpu, wall = _cpu_now(procs), time.monotonic() - (t_first or t_start)
+                # give the monitor a moment for the last messages.  In
                 # realtime a sample whose tick came whole periods late was never published
                 # (the summary's missed_samples): the sim's own count is what can arrive
                 published = _published(summary_file, n_expected)
@@ -641,10 +652,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
         status = 'interrupted'
         print('eha run: interrupted, stopping the nodes', file=err)
     finally:
-        for n, p in procs.items():
-            cpu[n] = _cpu_s(p.pid)
-        cpu['eha_run'] = _cpu_s(os.getpid())  # this process: the monitor (and progress)
-        wall = time.monotonic() - (t_first if t_first is not None else t_start)
+        if wall is None:  # the run ended otherwise (a node died, timeout, interrupt)
+            cpu, wall = _cpu_now(procs), time.monotonic() - (t_first or t_start)
         _stop(procs)
         for f in logs.values():
             f.close()

@@ -95,6 +95,9 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     result = json.loads(out)
     assert result['died'] == ['eha_controller'], result
     assert result['exit_codes']['eha_sim'] == 0 and result['exit_codes']['eha_recorder'] == 0
+    # the CPU window (wall_s) ends with the loop, not after the 2 s eha run then waits for a
+    # monitor that cannot catch up (no controller_state after the kill)
+    assert DURATION - 0.5 < result['wall_s'] < DURATION + 1.0, result['wall_s']
     summary = json.loads((logs / 'sim_summary.json').read_text())
     assert summary['done'] and summary['watchdog_trips'] >= 1
     assert summary['watchdog_tripped'] and summary['safety_state'] == 'watchdog'
