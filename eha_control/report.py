@@ -387,18 +387,19 @@ def _title(path: Path, m: dict[str, Any]) -> str:
              f'{TRANSIENT_S:g} s)', 'peak |u| ' + (f'{u * 1e3:.1f} mA' if u is not None
                                                     else 'n/a'),
              f"saturated {m['saturation_s']:.3f} s"]
+    est = []  # the estimate's figures: a line of their own (the title's width is the plot's)
     if m.get('mL_settle_s') is not None:
-        parts.append(f"mL settles {m['mL_settle_s']:.3f} s")
+        est.append(f"mL settles {m['mL_settle_s']:.3f} s (5 %)")
     if m.get('mL_error_mean_N') is not None:
-        parts.append(f"mL_hat - mL {m['mL_error_mean_N']:+.1f} ± {m['mL_error_std_N']:.1f} N "
-                     '(last half)')
+        est.append(f"mL_hat - mL {m['mL_error_mean_N']:+.1f} ± {m['mL_error_std_N']:.1f} N "
+                   'over the last half')
     gaps = m['gaps']
     late = (f", {gaps['late_commands']} late commands" if gaps['late_commands'] is not None
             else '')
     head = (f"{path.name}: {m['mode']}, {m['samples_used']} samples, "
             f"{'stable' if m['stable'] else 'UNSTABLE'}, {gaps['missing_samples']} missing "
             f'samples{late}')
-    return head + '\n' + ', '.join(parts)
+    return '\n'.join([head, ', '.join(parts)] + ([', '.join(est)] if est else []))
 
 
 def _jsonable(v: Any) -> Any:
