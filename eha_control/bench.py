@@ -28,6 +28,11 @@ Phases (one invocation, every child process ended before it returns):
 * ``realtime_delay2`` and ``realtime_delay2_fifo``: the ``realtime`` phase with ``--delay 2``
   (``command_delay`` and ``delay_comp`` 2: two periods for each command to arrive), without
   and with SCHED_FIFO 50;
+* ``realtime_nodes_only``: the three node processes started directly with the packaged
+  params, no ``eha run`` and no monitor (so nobody subscribes to ``sim/ground_truth`` or
+  ``controller_state``): CPU per node from ``NODES_ONLY_SETTLE_S`` after the processes
+  start (start-up left out) to the end of a run of ``duration`` + that (``cpu_window_s``);
+  rate, lost commands and RTT of the whole run from the sim's summary;
 * ``realtime_comparison``: rate, lost commands, RTT, CPU and RMS e1 of every realtime phase
   side by side;
 * ``lockstep`` and ``lockstep_one_process``: ``eha run --mode lockstep`` samples per second,
@@ -39,7 +44,7 @@ Phases (one invocation, every child process ended before it returns):
 
 ``--runs N`` repeats every phase N times and reports the median of every number (the
 per-run values under ``per_run``).  ``--duration`` bounds each realtime phase (default 5 s);
-the whole default bench takes about 80 s.  Progress goes to stderr.
+the whole default bench takes about 90 s.  Progress goes to stderr.
 
 ROS_DOMAIN_ID: a free one of 70-89 per phase (``EHA_BENCH_DOMAINS=lo-hi`` to change).
 """
@@ -576,6 +581,70 @@ def measure_lockstep(duration: float, one_process: bool = False) -> dict[str, An
     return out
 
 
+NODES_ONLY_SETTLE_S = 4.0  #: realtime_nodes_only: start-up left out of the CPU window [s]
+
+
+def measure_realtime_nodes_only(duration: float, tmp: Path) -> dict[str, Any]:
+    """The three node processes alone in realtime (see the module doc)."""
+    from eha_control import params as P
+    from eha_control.bringup import ProcessSpec
+
+    summary = tmp / f'realtime_{time.monotonic_ns()}.json'
+    pf = Path(P.config_path('eha.yaml'))
+    total = duration + NODES_ONLY_SETTLE_S
+    specs = [ProcessSpec(n, exe, mod, []) for n, exe, mod in (
+        ('eha_controller', 'eha_controller_node', 'eha_control.controller_node'),
+        ('eha_reference', 'eha_reference_node', 'eha_control.reference_node'))]
+    specs.append(ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node',
+                             ['-p', f'eha_sim:duration:={total!r}',
+                              '-p', f'eha_sim:summary_file:={summary}']))
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(_free_domain())
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    procs: list[subprocess.Popen[bytes]] = []
+    cpu0: list[float] = []
+    cpu1: list[float] = []
+    window = 0.0
+    deadline = time.monotonic() + 60.0 + 2.0 * total
+    try:
+        for spec in specs:
+            procs.append(subprocess.Popen(spec.command(pf), env=env, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL, start_new_session=True))
+        t_start = time.monotonic()
+        while time.monotonic() < t_start + NODES_ONLY_SETTLE_S and not summary.exists():
+            time.sleep(0.05)
+        cpu0, t0 = [_cpu_s(p.pid) for p in procs], time.monotonic()
+        while time.monotonic() < deadline and not summary.exists():
+            if any(p.poll() is not None for p in procs):
+                break
+            time.sleep(0.02)
+        cpu1, window = [_cpu_s(p.pid) for p in procs], time.monotonic() - t0
+    except OSError:  # a process gone before its CPU time was read
+        pass
+    finally:
+        _stop_procs(procs)
+    try:
+        res = json.loads(summary.read_text(encoding='utf-8'))
+    except (OSError, ValueError):
+        return {'status': 'failed', 'exit_codes': [p.returncode for p in procs]}
+    # the sim must have been running over the whole window (it starts once it is up)
+    running = bool(cpu1) and res.get('wall_s') is not None and res['wall_s'] >= window - 0.1
+    cpu = ({s.name: _r(100.0 * (b - a) / window, 1) for s, a, b in zip(specs, cpu0, cpu1)}
+           if running and window > 0.0 else {})
+    return {
+        'status': 'complete' if res.get('done') and running else 'incomplete',
+        'samples': res.get('samples'),
+        'loop_rate_hz': _r(res.get('rate_hz'), 3),
+        'rtt_p50_us': None if res.get('rtt_p50_s') is None else _r(res['rtt_p50_s'] * 1e6, 1),
+        'rtt_p99_us': None if res.get('rtt_p99_s') is None else _r(res['rtt_p99_s'] * 1e6, 1),
+        'lost_commands': res.get('lost_commands'),
+        'missed_samples': res.get('missed_samples'),
+        'cpu_window_s': _r(window, 3),
+        'cpu_percent': cpu,
+        'cpu_percent_total': _r(sum(cpu.values()), 1) if cpu else None,
+    }
+
+
 def measure_lockstep_nodes_only(duration: float, one_process: bool,
                                 tmp: Path) -> dict[str, Any]:
     """The loop's own lockstep throughput: the node processes (three, or ``eha_composed``)
@@ -682,8 +751,8 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
 
 
 _PHASES = ('pure', 'executors', 'realtime', 'realtime_recorder', 'realtime_one_process',
-           'realtime_fifo', 'realtime_delay2', 'realtime_delay2_fifo', 'lockstep',
-           'lockstep_one_process', 'lockstep_nodes_only')
+           'realtime_fifo', 'realtime_delay2', 'realtime_delay2_fifo', 'realtime_nodes_only',
+           'lockstep', 'lockstep_one_process', 'lockstep_nodes_only')
 #: ``realtime_fifo``: the SCHED_FIFO priority of the plant and controller processes
 FIFO_PRIORITY = 50
 _ROS_PHASES = _PHASES[1:]
@@ -735,6 +804,10 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             _err(f'realtime, three processes, command delay 2 (delay_comp 2)'
                  f'{f", SCHED_FIFO {prio}" if prio else ""}: {opts.duration:g} s')
             r[name] = measure_realtime(opts.duration, False, tmp, priority=prio, delay=2)
+    if 'realtime_nodes_only' not in skip:
+        _err(f'realtime, the three nodes alone (no eha run, no monitor): {opts.duration:g} s '
+             f'(+ {NODES_ONLY_SETTLE_S:g} s start-up)')
+        r['realtime_nodes_only'] = measure_realtime_nodes_only(opts.duration, tmp)
     if 'lockstep' not in skip:
         _err(f'lockstep: {opts.duration:g} simulated s')
         ls = measure_lockstep(opts.duration)

@@ -65,10 +65,20 @@ def test_bench_json(tmp_path):
         assert rt['realtime_priority'] == prio and rt['command_delay'] == delay, rt
         assert rt['sim_realtime_priority_applied'] in (0, prio), rt
         assert 500.0 < rt['loop_rate_hz'] < 1500.0, rt
+    alone = m['realtime_nodes_only']  # no eha run: CPU of the three node processes alone
+    assert alone['status'] == 'complete', alone
+    assert set(alone['cpu_percent']) == set(NODES), alone
+    assert all(0.0 < v < 200.0 for v in alone['cpu_percent'].values()), alone
+    assert alone['cpu_percent_total'] == pytest.approx(sum(alone['cpu_percent'].values()),
+                                                       abs=0.2)
+    assert alone['cpu_window_s'] > 0.5 and 500.0 < alone['loop_rate_hz'] < 1500.0, alone
+    assert 0.0 < alone['rtt_p50_us'] <= alone['rtt_p99_us'], alone
     assert set(m['realtime_comparison']) == {'realtime', 'realtime_recorder',
                                              'realtime_one_process', 'realtime_fifo',
-                                             'realtime_delay2', 'realtime_delay2_fifo'}
-    assert all(_num(v['rms_e1_um']) for v in m['realtime_comparison'].values())
+                                             'realtime_delay2', 'realtime_delay2_fifo',
+                                             'realtime_nodes_only'}
+    assert all(_num(v['rms_e1_um']) for k, v in m['realtime_comparison'].items()
+               if k != 'realtime_nodes_only')  # (no monitor: no RMS)
     assert 'eha_recorder' in m['realtime_recorder']['cpu_percent']
     assert 'eha_recorder' not in m['realtime']['cpu_percent']
 
