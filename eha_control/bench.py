@@ -584,6 +584,19 @@ def measure_lockstep(duration: float, one_process: bool = False) -> dict[str, An
 NODES_ONLY_SETTLE_S = 4.0  #: realtime_nodes_only: start-up left out of the CPU window [s]
 
 
+def _start_nodes(specs: list[Any], params_file: Path,
+                 procs: list[subprocess.Popen[bytes]]) -> None:
+    """Start node processes directly (no ``eha run``) on a free domain, this host only,
+    output discarded; appended to ``procs`` as they start (so the caller stops them all)."""
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(_free_domain())
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    for spec in specs:
+        procs.append(subprocess.Popen(spec.command(params_file), env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      start_new_session=True))
+
+
 def measure_realtime_nodes_only(duration: float, tmp: Path) -> dict[str, Any]:
     """The three node processes alone in realtime (see the module doc)."""
     from eha_control import params as P
@@ -598,18 +611,13 @@ def measure_realtime_nodes_only(duration: float, tmp: Path) -> dict[str, Any]:
     specs.append(ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node',
                              ['-p', f'eha_sim:duration:={total!r}',
                               '-p', f'eha_sim:summary_file:={summary}']))
-    env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(_free_domain())
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     procs: list[subprocess.Popen[bytes]] = []
     cpu0: list[float] = []
     cpu1: list[float] = []
     window = 0.0
     deadline = time.monotonic() + 60.0 + 2.0 * total
     try:
-        for spec in specs:
-            procs.append(subprocess.Popen(spec.command(pf), env=env, stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL, start_new_session=True))
+        _start_nodes(specs, pf, procs)
         t_start = time.monotonic()
         while time.monotonic() < t_start + NODES_ONLY_SETTLE_S and not summary.exists():
             time.sleep(0.05)
@@ -668,16 +676,10 @@ def measure_lockstep_nodes_only(duration: float, one_process: bool,
                                       'eha_control.reference_node'))]
         specs.append(ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.sim_node',
                                  ['-p', 'use_sim_time:=true', *sim_args]))
-    env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(_free_domain())
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     procs: list[subprocess.Popen[bytes]] = []
     deadline = time.monotonic() + 30.0 + 10.0 * duration
     try:
-        for spec in specs:
-            procs.append(subprocess.Popen(spec.command(Path(pf)), env=env,
-                                          stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL, start_new_session=True))
+        _start_nodes(specs, Path(pf), procs)
         while time.monotonic() < deadline and not summary.exists():
             if any(p.poll() is not None for p in procs):
                 break
