@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ['SAFETY_PARAMS', 'SafetyConfig', 'SafetyLayer']
+__all__ = ['SAFETY_PARAMS', 'SafetyConfig', 'SafetyLayer', 'command_age']
 
 
 @dataclass(frozen=True)
@@ -61,10 +61,23 @@ SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
     ('velocity_limit', 0.5, 'velocity limit [m/s]: beyond it a current in the direction of '
      'motion is refused', 1.0e-6, 100.0),
     ('max_command_age', 0.02, 'a valve_command stamped more than this before the newest '
-     'sample is rejected as stale [s]', 1.0e-4, 10.0),
+     'sample (realtime: or before now) is rejected as stale [s]', 1.0e-4, 10.0),
     ('fault_holdoff', 0.5, 'after a driver fault the current stays 0 until no fault was '
      'reported for this long [s]', 0.0, 60.0),
 )
+
+
+def command_age(j: int, k: int, max_age_samples: int, stamp_ns: int,
+                now_ns: int | None, max_age_ns: int) -> str | None:
+    """Why a command for sample ``j`` (stamp ``stamp_ns``) is stale when ``k`` is the newest
+    sample published, or None if it is fresh.  ``now_ns`` (realtime; None in lockstep) is the
+    clock the stamps are on: after a stall of the plant process ``k`` lags it, and the
+    commands that queued up meanwhile are old by the clock though young by ``k``."""
+    if j < k - max_age_samples:
+        return f'{k - j} samples old'
+    if now_ns is not None and stamp_ns < now_ns - max_age_ns:
+        return f'{(now_ns - stamp_ns) * 1e-6:.1f} ms old'
+    return None
 
 
 @dataclass
@@ -99,6 +112,7 @@ class SafetyLayer:
         self.tripped = False
         self.trip_ns: int | None = None  #: when the watchdog last tripped
         self.trip_sample_ns: int | None = None  #: the sample being written then (its stamp)
+        self.last_sample_ns: int | None = None  #: stamp of the last command taken
         self.last_trip_latency_s: float | None = None  #: trip time - last receipt
         self.estopped = False
         self.estop_asserted = False
@@ -116,10 +130,10 @@ class SafetyLayer:
             if sample_ns is not None and trip is not None and sample_ns < trip:
                 self.counters.stale_after_trip += 1
                 return False
-            self.last_rx_ns = now_ns
+            self.last_rx_ns, self.last_sample_ns = now_ns, sample_ns
             self.tripped = False
             return True
-        self.last_rx_ns = now_ns
+        self.last_rx_ns, self.last_sample_ns = now_ns, sample_ns
         return False
 
     def reject(self, reason: str) -> int:
@@ -224,6 +238,8 @@ class SafetyLayer:
         out.update(self.counters.as_dict())
         out['watchdog_tripped'] = self.tripped
         out['last_trip_latency_s'] = self.last_trip_latency_s
+        out['last_trip_sample_ns'] = self.trip_sample_ns
+        out['last_command_sample_ns'] = self.last_sample_ns
         out['estop_latched'] = self.estopped
         out['estop_asserted'] = self.estop_asserted
         out['fault'] = self.fault_text or ''

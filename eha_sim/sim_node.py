@@ -65,7 +65,7 @@ from eha_control.ros_params import (ConfigError, Extra, Throttle, declare_extras
                                     run_node)
 from eha_msgs_py import contract as C
 from eha_sim.driver import Driver, DriverError, Reading, SimDriver
-from eha_sim.safety import SafetyConfig, SafetyLayer
+from eha_sim.safety import SafetyConfig, SafetyLayer, command_age
 
 __all__ = ['EXTRAS', 'PlantNode', 'RttHistogram', 'SAFETY_EXTRAS', 'SimNode', 'main']
 
@@ -151,6 +151,7 @@ class PlantNode(Node):
         self.dt_ns = round(1e9 / v['rate_hz'])
         self.dt_s = 1.0 / v['rate_hz']
         self.max_age_samples = max(1, round(x['max_command_age'] * 1e9 / self.dt_ns))
+        self.max_age_ns = self.max_age_samples * self.dt_ns
         #: the command computed from sample k acts over [t_{k+d}, t_{k+d+1})
         self.delay = int(v['command_delay'])
         if self.max_age_samples < self.delay:
@@ -538,9 +539,10 @@ class PlantNode(Node):
         if j > self.k:
             self._reject('future', f'stamp of sample {j}, newest published is {self.k}')
             return
-        if j < self.k - self.max_age_samples:
-            self._reject('stale', f'stamp of sample {j}, {self.k - j} samples old '
-                         f'(> max_command_age)')
+        old = command_age(j, self.k, self.max_age_samples, stamp,
+                          None if self.lockstep else time.time_ns(), self.max_age_ns)
+        if old is not None:
+            self._reject('stale', f'stamp of sample {j}, {old} (> max_command_age)')
             return
         if not self.lockstep and self.safety.command_received(now, stamp) and self.throttle('wd2'):
             self.get_logger().info(f'valve_command resumed (sample {j}): watchdog cleared '

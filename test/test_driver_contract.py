@@ -12,7 +12,7 @@ from eha_control import params as P
 from eha_sim import wire
 from eha_sim.driver import Differentiator, Driver, DriverError, SimDriver
 from eha_sim.plant import Plant
-from eha_sim.safety import SafetyConfig, SafetyLayer
+from eha_sim.safety import SafetyConfig, SafetyLayer, command_age
 from eha_sim.udp_driver import UdpDriver
 
 
@@ -96,14 +96,28 @@ def test_watchdog_trip_cleared_only_by_a_command_after_it():
     for late in (101, 104, 106):  # queued before the trip, taken after it
         assert s.command_received(8 * ms, late * ms) is False
     assert s.tripped and s.counters.stale_after_trip == 3
+    assert s.status()['last_trip_sample_ns'] == 107 * ms
+    assert s.status()['last_command_sample_ns'] == 100 * ms  # the stale ones are not taken
     assert s.apply(0.01, 0.0, 0.0, 8 * ms, 108 * ms) == 0.0
     assert s.counters.watchdog_trips == 1 and s.last_rx_ns == 0  # still the same trip
     assert s.command_received(9 * ms, 107 * ms) is True  # answers the trip's sample
-    assert not s.tripped and s.last_rx_ns == 9 * ms
+    assert not s.tripped and s.last_rx_ns == 9 * ms and s.last_sample_ns == 107 * ms
     assert s.apply(0.01, 0.0, 0.0, 9 * ms, 109 * ms) == 0.01
     # not tripped: any valid command feeds the watchdog (order is the node's business)
     assert s.command_received(10 * ms, 105 * ms) is False and s.last_rx_ns == 10 * ms
     assert s.status()['stale_after_trip'] == 3
+
+
+def test_command_age_by_samples_and_by_the_clock():
+    ms = 1_000_000
+    t0 = 1_000 * ms  # the stamp of sample 0
+    # k = 100 is the newest sample; 20 samples / 20 ms of age allowed
+    assert command_age(80, 100, 20, t0 + 80 * ms, t0 + 100 * ms, 20 * ms) is None
+    assert command_age(79, 100, 20, t0 + 79 * ms, t0 + 100 * ms, 20 * ms) == '21 samples old'
+    # the plant process slept 130 ms: k is still 100, the clock is at sample 230
+    assert command_age(100, 100, 20, t0 + 100 * ms, t0 + 230 * ms, 20 * ms) == '130.0 ms old'
+    # lockstep: no clock, samples only
+    assert command_age(100, 100, 20, t0 + 100 * ms, None, 20 * ms) is None
 
 
 def test_safe_hold_current_and_lockstep_without_watchdog():

@@ -40,9 +40,17 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
                             extra={'eha_sim': sim_args})
         try:
             lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 800, timeout=60.0)
+            probe = lis.node.create_publisher(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
+                                              C.VALVE_COMMAND.qos())
             sim = procs['eha_sim'].proc
             os.kill(sim.pid, signal.SIGSTOP)
-            time.sleep(STALL_S)
+            time.sleep(0.02)  # (what the sim published before it stopped has arrived)
+            # a command for the newest sample, sent while the sim sleeps: once it is awake
+            # that sample is still its newest, but the command is 130 ms old by the clock
+            newest = max(C.time_to_ns(m.header.stamp)
+                         for m in list(lis.messages[C.GROUND_TRUTH.name]))
+            probe.publish(C.make_command(newest, 'eha_joint', 0.0))
+            time.sleep(STALL_S - 0.02)
             os.kill(sim.pid, signal.SIGCONT)
             end = time.monotonic() + 30.0
             while time.monotonic() < end and not summary.exists():
@@ -55,6 +63,9 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
     assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
     s = json.loads(summary.read_text())
     assert s['done'] and s['missed_samples'] >= 0.6 * STALL_S * 1000, s
+    # the probe (and whatever the controller sent meanwhile) was refused as stale by the
+    # clock, though its sample was the newest published one when the sim woke up
+    assert s['rejected_stale'] >= 1, s
     # before the fix every missed sample was also a "lost command"
     assert s['lost_commands'] < 0.25 * s['missed_samples'], s
     # the published samples are the planned ones minus the missed ones

@@ -114,14 +114,19 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     applied = sorted((C.time_to_ns(a.header.stamp), a.effort[0])
                      for _, a in m[C.APPLIED_CURRENT.name])
     assert cmds and applied
-    last_log, last_cmd = max(cmds, key=lambda x: C.time_to_ns(x[1].header.stamp))
-    last_stamp = C.time_to_ns(last_cmd.header.stamp)
+    last_stamp = max(C.time_to_ns(c.header.stamp) for _, c in cmds)
+    # the last command the plant took (its summary) and the trip after it.  Under load a trip
+    # can also come and go before the kill (commands later than command_timeout), so the
+    # latch is judged from the final trip, which must come after the last command taken
+    taken, t_zero = summary['last_command_sample_ns'], summary['last_trip_sample_ns']
+    assert taken is not None and t_zero is not None and taken < t_zero, summary
+    assert taken <= last_stamp, (taken, last_stamp)  # (later ones were refused as stale)
+    last_log = min(log for log, c in cmds if C.time_to_ns(c.header.stamp) == taken)
     assert killed_at - 0.5e9 < last_log < killed_at + 0.5e9  # the commands stopped at the kill
-    after = [(s, u) for s, u in applied if s > last_stamp]
-    zero = [i for i, (_, u) in enumerate(after) if u == 0.0]
-    assert zero, 'no zero current after the last command'
-    t_zero = after[zero[0]][0]
-    assert all(u == 0.0 for _, u in after[zero[0]:]), 'the watchdog latches until commands resume'
+    after = [(s, u) for s, u in applied if s >= t_zero]
+    assert after and after[0] == (t_zero, 0.0), after[:3]
+    back = [(s, u) for s, u in after if u != 0.0]
+    assert not back, ('the watchdog latches until commands resume', back[:5], summary)
     # trip latency: first interval at 0 A minus the receipt of the last command (recorder
     # receive time, same host clock): 5 ms timeout + up to one 1 ms tick (+ loose slack for
     # this shared VM's scheduling)
@@ -134,9 +139,10 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     drift = max(abs(x - x_trip[0]) for x in x_trip)
     held_s = (x_trip and (truth[-1][0] - t_zero) * 1e-9)
     print(json.dumps({'trip_latency_from_bag_s': latency_s, 'trip_latency_in_sim_s': sim_latency,
-                      'zero_after_last_stamp_s': (t_zero - last_stamp) * 1e-9,
+                      'zero_after_last_taken_s': (t_zero - taken) * 1e-9,
                       'max_tick_lateness_s': summary['max_tick_lateness_s'],
-                      'samples_after_last_command_before_zero': zero[0],
+                      'commands_refused_after_last_taken': (last_stamp - taken) // 1_000_000,
+                      'rejected_stale': summary.get('rejected_stale', 0),
                       'drift_m': drift, 'held_s': held_s,
                       'stale_after_trip': summary['stale_after_trip'],
                       'watchdog_trips': summary['watchdog_trips']}))
