@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ['SAFETY_PARAMS', 'SafetyConfig', 'SafetyLayer', 'command_age']
+__all__ = ['SAFETY_PARAMS', 'SafetyConfig', 'SafetyLayer']
 
 
 @dataclass(frozen=True)
@@ -65,19 +65,6 @@ SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
     ('fault_holdoff', 0.5, 'after a driver fault the current stays 0 until no fault was '
      'reported for this long [s]', 0.0, 60.0),
 )
-
-
-def command_age(j: int, k: int, max_age_samples: int, stamp_ns: int,
-                now_ns: int | None, max_age_ns: int) -> str | None:
-    """Why a command for sample ``j`` (stamp ``stamp_ns``) is stale when ``k`` is the newest
-    sample published, or None if it is fresh.  ``now_ns`` (realtime; None in lockstep) is the
-    clock the stamps are on: after a stall of the plant process ``k`` lags it, and the
-    commands that queued up meanwhile are old by the clock though young by ``k``."""
-    if j < k - max_age_samples:
-        return f'{k - j} samples old'
-    if now_ns is not None and stamp_ns < now_ns - max_age_ns:
-        return f'{(now_ns - stamp_ns) * 1e-6:.1f} ms old'
-    return None
 
 
 @dataclass

@@ -65,7 +65,7 @@ from eha_control.ros_params import (ConfigError, Extra, Throttle, declare_extras
                                     run_node)
 from eha_msgs_py import contract as C
 from eha_sim.driver import Driver, DriverError, Reading, SimDriver
-from eha_sim.safety import SafetyConfig, SafetyLayer, command_age
+from eha_sim.safety import SafetyConfig, SafetyLayer
 
 __all__ = ['EXTRAS', 'PlantNode', 'RttHistogram', 'SAFETY_EXTRAS', 'SimNode', 'main']
 
@@ -539,11 +539,17 @@ class PlantNode(Node):
         if j > self.k:
             self._reject('future', f'stamp of sample {j}, newest published is {self.k}')
             return
-        old = command_age(j, self.k, self.max_age_samples, stamp,
-                          None if self.lockstep else time.time_ns(), self.max_age_ns)
-        if old is not None:
-            self._reject('stale', f'stamp of sample {j}, {old} (> max_command_age)')
+        if j < self.k - self.max_age_samples:
+            self._reject('stale', f'stamp of sample {j}, {self.k - j} samples old '
+                         f'(> max_command_age)')
             return
+        if not self.lockstep:  # old by the clock as well: after a stall of this process, k
+            try:               # lags the clock, and what queued up meanwhile looks young by k
+                C.check_stamp(stamp, time.time_ns(), 'valve_command',
+                              max_age_ns=self.max_age_ns, future_ns=self.max_age_ns)
+            except C.ContractError as exc:
+                self._reject('stale', f'{exc} (> max_command_age)')
+                return
         if not self.lockstep and self.safety.command_received(now, stamp) and self.throttle('wd2'):
             self.get_logger().info(f'valve_command resumed (sample {j}): watchdog cleared '
                                    f'({self.safety.counters.watchdog_trips} trips so far)')

@@ -76,3 +76,18 @@ def test_wrong_lengths_are_refused_with_the_field_named():
         C.JointStateCdr(['j'], 1, 0, 0).pack(0, (1.0, 2.0))
     with pytest.raises(C.ContractError, match='6 signals expected, got 5'):
         C.SignalsWriter(C.CONTROLLER_SIGNALS).pack(0, [0.0] * 5)
+
+
+def test_check_stamp_age_and_future():
+    """The clock check every node applies to incoming stamps (the plant to valve_command as
+    well, in realtime: after its own 130 ms stall a command for what is still its newest
+    sample is old by the clock)."""
+    ms = 1_000_000
+    now = 10_000 * ms
+    assert C.check_stamp(now - 20 * ms, now, 'x', max_age_ns=20 * ms, future_ns=20 * ms) \
+        == now - 20 * ms
+    with pytest.raises(C.ContractError, match=r'130\.000 ms old'):
+        C.check_stamp(now - 130 * ms, now, 'valve_command', max_age_ns=20 * ms,
+                      future_ns=20 * ms)
+    with pytest.raises(C.ContractError, match='in the future'):
+        C.check_stamp(now + 21 * ms, now, 'x', max_age_ns=20 * ms, future_ns=20 * ms)

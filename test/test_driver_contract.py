@@ -12,7 +12,7 @@ from eha_control import params as P
 from eha_sim import wire
 from eha_sim.driver import Differentiator, Driver, DriverError, SimDriver
 from eha_sim.plant import Plant
-from eha_sim.safety import SafetyConfig, SafetyLayer, command_age
+from eha_sim.safety import SafetyConfig, SafetyLayer
 from eha_sim.udp_driver import UdpDriver
 
 
@@ -106,18 +106,6 @@ def test_watchdog_trip_cleared_only_by_a_command_after_it():
     # not tripped: any valid command feeds the watchdog (order is the node's business)
     assert s.command_received(10 * ms, 105 * ms) is False and s.last_rx_ns == 10 * ms
     assert s.status()['stale_after_trip'] == 3
-
-
-def test_command_age_by_samples_and_by_the_clock():
-    ms = 1_000_000
-    t0 = 1_000 * ms  # the stamp of sample 0
-    # k = 100 is the newest sample; 20 samples / 20 ms of age allowed
-    assert command_age(80, 100, 20, t0 + 80 * ms, t0 + 100 * ms, 20 * ms) is None
-    assert command_age(79, 100, 20, t0 + 79 * ms, t0 + 100 * ms, 20 * ms) == '21 samples old'
-    # the plant process slept 130 ms: k is still 100, the clock is at sample 230
-    assert command_age(100, 100, 20, t0 + 100 * ms, t0 + 230 * ms, 20 * ms) == '130.0 ms old'
-    # lockstep: no clock, samples only
-    assert command_age(100, 100, 20, t0 + 100 * ms, None, 20 * ms) is None
 
 
 def test_safe_hold_current_and_lockstep_without_watchdog():
