@@ -6,7 +6,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ['Metrics', 'SETTLE_BAND', 'TRANSIENT_S', 'compute_metrics', 'settle_time']
+__all__ = ['Metrics', 'SETTLE_BAND', 'TRANSIENT_S', 'compute_metrics', 'estimate_error_text',
+           'settle_time']
 
 Metrics = dict[str, Any]
 TRANSIENT_S = 0.1  #: RMS and max |e1| are taken over t >= 0.1 s (the paper's start-up)
@@ -84,3 +85,11 @@ def compute_metrics(
             out['mL_error_mean_N'] = float(np.mean(err))
             out['mL_error_std_N'] = float(np.std(err))
     return out
+
+
+def estimate_error_text(m: Metrics) -> str | None:
+    """The estimate's error figures as ``eha sim`` and ``eha report`` print them."""
+    if m.get('mL_error_mean_N') is None:
+        return None
+    return (f"mL_hat - mL over the last half: mean {m['mL_error_mean_N']:+.3f} N, "
+            f"std {m['mL_error_std_N']:.3f} N")

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from eha_control.metrics import TRANSIENT_S, compute_metrics
+from eha_control.metrics import TRANSIENT_S, compute_metrics, estimate_error_text
 from eha_control.params import ParamError, load_params, parse_override
 
 __all__ = ['RunData', 'build_report', 'load_run', 'main']
@@ -481,9 +481,8 @@ def main(argv: list[str] | None = None) -> int:
                   f'{TRANSIENT_S:g} s), peak |u| {u * 1e3:.3f} mA, saturated '
                   f"{m['saturation_s']:.3f} s, mL settles at "
                   + (f"{m['mL_settle_s']:.3f} s" if m['mL_settle_s'] is not None else 'never'))
-        if m.get('mL_error_mean_N') is not None:
-            print(f"  mL_hat - mL over the last half: mean {m['mL_error_mean_N']:+.3f} N, "
-                  f"std {m['mL_error_std_N']:.3f} N")
+        if (est := estimate_error_text(m)) is not None:
+            print(f'  {est}')
         lr = m['loop_rate_hz']
         print(f"  loop {lr:.1f} Hz" if lr else '  loop rate n/a', end='')
         lat = m['latency_state_to_command_s']

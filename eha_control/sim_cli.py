@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from eha_control.metrics import estimate_error_text
 from eha_control.params import ParamError, config_path, load_params, parse_override
 
 __all__ = ['apply_common', 'main']
@@ -120,9 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         if metrics['peak_abs_u_A'] is not None:
             print(f"  peak |u| {metrics['peak_abs_u_A'] * 1e3:.3f} mA, mL settles (5 %) at "
                   f"{metrics['mL_settle_s']} s")
-        if metrics['mL_error_mean_N'] is not None:
-            print(f"  mL_hat - mL over the last half: mean {metrics['mL_error_mean_N']:+.3f} N, "
-                  f"std {metrics['mL_error_std_N']:.3f} N")
+        if (est := estimate_error_text(metrics)) is not None:
+            print(f'  {est}')
         print(f"  {args.duration:g} s simulated in {wall:.3f} s "
               f"({metrics['realtime_factor']:.0f}x real time)")
         if args.plot:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eha_control.metrics import compute_metrics
+from eha_control.metrics import compute_metrics, estimate_error_text
 
 
 def _metrics(mL_hat, mL, t):
@@ -31,11 +31,14 @@ def test_estimate_bias_and_noise_over_the_last_half():
     quiet = _metrics(mL + 3.8 + start, mL, t)
     assert quiet['mL_settle_s'] == pytest.approx(2.0)
     assert quiet['mL_error_mean_N'] == pytest.approx(3.8) and quiet['mL_error_std_N'] < 1e-9
+    assert estimate_error_text(quiet) == ('mL_hat - mL over the last half: mean +3.800 N, '
+                                          'std 0.000 N')
 
 
 def test_no_estimate_no_error_figures():
     t = np.arange(101) * 1e-3
     m = _metrics(None, None, t)
     assert m['mL_error_mean_N'] is None and m['mL_error_std_N'] is None
+    assert estimate_error_text(m) is None
     bad = _metrics(np.full_like(t, np.nan), np.full_like(t, 98.0), t)
     assert bad['mL_error_mean_N'] is None
