@@ -10,14 +10,15 @@ Works both ways:
 
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 package_name = 'eha_joint'
 
 setup(
     name=package_name,
     version='0.1.0',
-    packages=['eha_control', 'eha_sim', 'eha_msgs_py'],
+    packages=find_packages(include=['eha_control', 'eha_control.*', 'eha_sim', 'eha_sim.*',
+                                     'eha_msgs_py', 'eha_msgs_py.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{package_name}']),
         (f'share/{package_name}', ['package.xml']),
@@ -38,14 +39,14 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'eha = eha_control.cli:main',
-            'eha_sim_node = eha_sim.sim_node:main',
-            'eha_controller_node = eha_control.controller_node:main',
-            'eha_reference_node = eha_control.reference_node:main',
-            'eha_recorder_node = eha_control.recorder_node:main',
-            'eha_driver_node = eha_sim.driver_node:main',
-            'eha_emulator = eha_sim.emulator:main',
-            'eha_composed = eha_control.composed:main',
+            'eha = eha_control.cli.main:main',
+            'eha_sim_node = eha_sim.ros.sim_node:main',
+            'eha_controller_node = eha_control.ros.controller_node:main',
+            'eha_reference_node = eha_control.ros.reference_node:main',
+            'eha_recorder_node = eha_control.ros.recorder_node:main',
+            'eha_driver_node = eha_sim.ros.driver_node:main',
+            'eha_emulator = eha_sim.device.emulator:main',
+            'eha_composed = eha_sim.ros.composed:main',
         ],
     },
 )

@@ -3,8 +3,8 @@
 A driver only talks to the device.  Everything else — the sample clock, the contract topics
 (``joint_states``, ``applied_current``, ``valve_command``, ``estop``), message validation,
 the command watchdog, current/position/velocity limits, the e-stop latch, fault handling and
-``/diagnostics`` — is the shared plant node ``eha_sim.sim_node.PlantNode``, the same code for
-the simulation (``SimDriver`` below) and for every hardware driver (``eha_sim.udp_driver``).
+``/diagnostics`` — is the shared plant node ``eha_sim.ros.sim_node.PlantNode``, the same code for
+the simulation (``SimDriver`` below) and for every hardware driver (``eha_sim.device.udp_driver``).
 
 Per sample (``rate_hz``) the node calls, from one thread:
 

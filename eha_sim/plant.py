@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from eha_control.model import EHAParams, ETDIntegrator
+from eha_control.core.model import EHAParams, ETDIntegrator
 
 __all__ = ['LoadProfile', 'Plant', 'PlantConfig', 'SensorNoise', 'SensorNoiseConfig']
 

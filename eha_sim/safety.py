@@ -1,7 +1,7 @@
 """The plant side's safety layer: what stands between a ``valve_command`` and the valve.
 
 Pure Python (no rclpy), shared by every plant node (the sim and every hardware driver go
-through the same ``SafetyLayer``; ``eha_sim.sim_node.PlantNode`` calls it once per sample).
+through the same ``SafetyLayer``; ``eha_sim.ros.sim_node.PlantNode`` calls it once per sample).
 
 Per sample the node calls ``apply(u_cmd, x1, x2, now_ns)`` with the newest command current,
 the *measured* position and velocity of the sample and the steady-clock time; it returns the
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ['SAFETY_PARAMS', 'SafetyConfig', 'SafetyLayer']
+__all__ = ['SafetyConfig', 'SafetyLayer']
 
 
 @dataclass(frozen=True)
@@ -44,27 +44,6 @@ class SafetyConfig:
     velocity_limit: float = 0.5  #: [m/s]
     fault_holdoff_s: float = 0.5  #: a driver fault holds 0 A this long after its last report
     watchdog: bool = True  #: false in lockstep (the sim waits for every command there)
-
-
-#: node parameters of the safety layer: (name, default, description, lo, hi); the plant
-#: nodes declare them (``eha_sim.sim_node.EXTRAS``), the README ("Bring up your own actuator") explains them
-SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
-    ('command_timeout', 0.005, 'command watchdog [s]: no valid valve_command received for '
-     'this long (steady clock) -> safe_current, latched until a command answers a sample '
-     'published at or after the trip', 1.0e-4, 10.0),
-    ('safe_current', 0.0, 'current held while the watchdog is tripped [A] (|.| <= i_max)',
-     -1.0, 1.0),
-    ('position_min', -0.045, 'position soft limit [m]: at or below it a current driving '
-     'further out (u < 0) is refused', -10.0, 10.0),
-    ('position_max', 0.045, 'position soft limit [m]: at or above it a current driving '
-     'further out (u > 0) is refused', -10.0, 10.0),
-    ('velocity_limit', 0.5, 'velocity limit [m/s]: beyond it a current in the direction of '
-     'motion is refused', 1.0e-6, 100.0),
-    ('max_command_age', 0.02, 'a valve_command stamped more than this before the newest '
-     'sample (realtime: or before now) is rejected as stale [s]', 1.0e-4, 10.0),
-    ('fault_holdoff', 0.5, 'after a driver fault the current stays 0 until no fault was '
-     'reported for this long [s]', 0.0, 60.0),
-)
 
 
 @dataclass

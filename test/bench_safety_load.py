@@ -53,7 +53,7 @@ def main() -> int:
                                    '--quiet'], start_new_session=True)
         time.sleep(1.0)
     try:
-        r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
+        r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'run', '--params', str(pf),
                             '--plant', opts.plant, '--duration', str(opts.duration), '--json',
                             '--no-record', '--log-dir', str(tmp / 'logs')],
                            env=env(opts.domain), cwd=REPO, capture_output=True, text=True,

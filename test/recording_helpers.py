@@ -13,7 +13,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from eha_control.bringup import bound_udp_ports
+from eha_control.cli.bringup import bound_udp_ports
 
 REPO = Path(__file__).resolve().parent.parent
 HERE = Path(__file__).resolve().parent
@@ -84,7 +84,7 @@ class Procs:
 
 def start_recorder(procs: Procs, env: dict[str, str], ns: str, bag: Path, log: Path,
                    *params: str) -> subprocess.Popen[str]:
-    argv = [sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
+    argv = [sys.executable, '-m', 'eha_control.ros.recorder_node', '--ros-args',
             '-r', f'__ns:={ns}', '-p', f'output_dir:={bag}']
     for p in params:
         argv += ['-p', p]

@@ -35,9 +35,9 @@ STABLE_SETS = (
 
 #: node name -> python module (what ``ros2 run eha_joint <exe>`` starts)
 MODULES = {
-    'eha_sim': 'eha_sim.sim_node',
-    'eha_controller': 'eha_control.controller_node',
-    'eha_reference': 'eha_control.reference_node',
+    'eha_sim': 'eha_sim.ros.sim_node',
+    'eha_controller': 'eha_control.ros.controller_node',
+    'eha_reference': 'eha_control.ros.reference_node',
 }
 
 
@@ -46,7 +46,7 @@ def domain() -> Iterable[int]:
     """A private ROS_DOMAIN_ID in 10-29 for one test: no DDS port of it bound on this host,
     and claimed with a lock file, so two test runs at once (another engineer running these
     tests too) never share a domain."""
-    from eha_control.bringup import bound_udp_ports
+    from eha_control.cli.bringup import bound_udp_ports
 
     bound = bound_udp_ports()
     start = os.getpid() % 20
@@ -74,10 +74,10 @@ def domain() -> Iterable[int]:
 def eha_run_cmd(*args: str) -> list[str]:
     """``eha run ARGS`` as a subprocess command, without the recorder when it can be
     switched off (these tests are about the three control nodes)."""
-    from eha_control.bringup import build_parser
+    from eha_control.cli.run import build_parser
 
     extra = ['--no-record'] if '--no-record' in build_parser().format_help() else []
-    return [sys.executable, '-m', 'eha_control.cli', 'run', *args, *extra]
+    return [sys.executable, '-m', 'eha_control.cli.main', 'run', *args, *extra]
 
 
 def ros_env(domain: int) -> dict[str, str]:

@@ -12,6 +12,7 @@ import pytest
 pytest.importorskip('rosbags')
 
 from eha_control import bag as eb  # noqa: E402
+from eha_control.cli.bag import main as bag_main  # noqa: E402
 
 JS = 'sensor_msgs/msg/JointState'
 
@@ -102,12 +103,12 @@ def test_repair_cli_and_info_cli(tmp_path: Path, capsys: pytest.CaptureFixture[s
     d = tmp_path / 'x'
     d.mkdir()
     (d / 'x.mcap').write_bytes(data[: len(data) * 2 // 3])
-    assert eb.main(['info', str(d)]) == 0
+    assert bag_main(['info', str(d)]) == 0
     assert 'NOT intact' in capsys.readouterr().out
-    assert eb.main(['repair', str(d), '--keep-original']) == 0
+    assert bag_main(['repair', str(d), '--keep-original']) == 0
     out = capsys.readouterr().out
     assert 'repaired' in out and (d / 'x.mcap.orig').is_file()
-    assert eb.main(['info', str(d)]) == 0
+    assert bag_main(['info', str(d)]) == 0
     assert 'intact;' in capsys.readouterr().out
 
 
@@ -115,8 +116,8 @@ def test_garbage_is_an_error_not_a_crash(tmp_path: Path):
     d = tmp_path / 'g'
     d.mkdir()
     (d / 'g.mcap').write_bytes(b'not an mcap file at all')
-    assert eb.main(['repair', str(d)]) == 1
-    assert eb.main(['repair', str(tmp_path / 'missing')]) == 1
+    assert bag_main(['repair', str(d)]) == 1
+    assert bag_main(['repair', str(tmp_path / 'missing')]) == 1
     empty = tmp_path / 'e'
     empty.mkdir()
     (empty / 'e.mcap').write_bytes(b'')

@@ -1,4 +1,4 @@
-"""Baseline controllers (eha_control.baselines): laws, tuning rule, DOB, factory, closed loop."""
+"""Baseline controllers (eha_control.core.baselines): laws, tuning rule, DOB, factory, closed loop."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eha_control.baselines import (
+from eha_control.core.baselines import (
     DisturbanceObserver,
     DOBController,
     PIDController,
@@ -19,8 +19,8 @@ from eha_control.baselines import (
     pid_gains,
     pid_target_poles,
 )
-from eha_control.compare import ripple
-from eha_control.controller import (
+from eha_control.analysis.compare import ripple
+from eha_control.core.controller import (
     CascadeGains,
     Controller,
     cascade_law,
@@ -28,8 +28,8 @@ from eha_control.controller import (
     sigma_from_gains,
     sigma_law,
 )
-from eha_control.model import EHAParams
-from eha_control.offline import simulate
+from eha_control.core.model import EHAParams
+from eha_control.analysis.offline import simulate
 from eha_control.params import ParamError, check, load_params, parse_override
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
@@ -186,7 +186,7 @@ def test_observer_off_loses_the_load(paper_runs: dict) -> None:
 @pytest.mark.parametrize(('config', 'rate', 'delay'), [('eha.yaml', 1000.0, 1),
                                                        ('paper.yaml', 50000.0, 0)])
 def test_pid_with_the_rule_is_stable_and_tracks(config: str, rate: float, delay: int) -> None:
-    from eha_control.compare import pid_tuning
+    from eha_control.analysis.compare import pid_tuning
 
     w, z = pid_tuning(EHAParams(), rate)
     res = simulate(_params(config, rate, 2, ['eha_controller.controller=pid',

@@ -29,7 +29,7 @@ def test_bench_json(tmp_path):
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env.pop('ROS_DOMAIN_ID', None)
-    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'bench', '--duration', '1',
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'bench', '--duration', '1',
                         '--json'], env=env, cwd=tmp_path, capture_output=True, text=True,
                        timeout=150)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -110,7 +110,7 @@ def test_bench_json(tmp_path):
 
 
 def test_pure_figures_are_medians_over_fresh_processes():
-    from eha_control.bench import measure_pure_processes
+    from eha_control.cli.bench import measure_pure_processes
 
     m = measure_pure_processes(3)
     for key in ('controller_step_us', 'sim_step_us', 'offline_realtime_factor'):

@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eha_control.compare import main, pid_tuning, ripple, rows
-from eha_control.model import EHAParams
-from eha_control.offline import simulate
+from eha_control.analysis.compare import pid_tuning, ripple, rows
+from eha_control.cli.compare import main
+from eha_control.core.model import EHAParams
+from eha_control.analysis.offline import simulate
 from eha_control.params import load_params
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'

@@ -14,6 +14,8 @@ from rclpy.serialization import deserialize_message, serialize_message  # noqa: 
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
+from eha_msgs_py import cdr
+
 from eha_msgs_py import contract as C  # noqa: E402
 
 STAMPS = (0, 1, 999_999_999, 1_000_000_000, 1_797_163_473_201_684_910, 2**31 * 10**9 - 1)
@@ -36,7 +38,7 @@ def test_joint_state_cdr_is_the_message(seed):
     ns = [rng.randint(0, 5) for _ in range(3)]
     vals = [[rng.uniform(-1e6, 1e6) for _ in range(n)] for n in ns]
     stamp = rng.choice(STAMPS)
-    data = C.JointStateCdr(names, *ns, frame_id=frame).pack(stamp, *vals)
+    data = cdr.JointStateCdr(names, *ns, frame_id=frame).pack(stamp, *vals)
     assert isinstance(data, bytes)
     assert deserialize_message(data, JointState) == _msg(stamp, names, *vals, frame)
     # and rmw's bytes carry the same content: re-serialising the decoded message and
@@ -48,34 +50,34 @@ def test_joint_state_cdr_is_the_message(seed):
 def test_state_command_signals_writers_match_the_make_functions():
     for stamp in STAMPS:
         x1, x2, f = 0.0123, -0.4, 2.5e3
-        got = deserialize_message(C.StateWriter('eha_joint').pack(stamp, x1, x2, f),
+        got = deserialize_message(cdr.StateWriter('eha_joint').pack(stamp, x1, x2, f),
                                   JointState)
         assert got == C.make_state(stamp, 'eha_joint', x1, x2, f)
-        assert C.read_state_cdr(C.StateWriter('j').pack(stamp, x1, x2, f), 'j') == (
+        assert cdr.read_state_cdr(cdr.StateWriter('j').pack(stamp, x1, x2, f), 'j') == (
             stamp, x1, x2, f)
-        got = deserialize_message(C.CommandWriter('eha_joint').pack(stamp, -0.01), JointState)
+        got = deserialize_message(cdr.CommandWriter('eha_joint').pack(stamp, -0.01), JointState)
         assert got == C.make_command(stamp, 'eha_joint', -0.01)
-        assert C.read_command_cdr(C.CommandWriter('j').pack(stamp, 0.02), 'j') == (stamp, 0.02)
+        assert cdr.read_command_cdr(cdr.CommandWriter('j').pack(stamp, 0.02), 'j') == (stamp, 0.02)
         vals = [1.5, -2.0, 3.25, 4.0, 5e-9, -6.0]
-        data = C.SignalsWriter(C.CONTROLLER_SIGNALS).pack(stamp, vals)
+        data = cdr.SignalsWriter(C.CONTROLLER_SIGNALS).pack(stamp, vals)
         assert deserialize_message(data, JointState) == C.make_signals(
             stamp, C.CONTROLLER_SIGNALS, vals)
-        assert C.read_signals_cdr(data) == (stamp, tuple(vals))
-        clock = deserialize_message(C.clock_cdr(stamp), Clock)
+        assert cdr.read_signals_cdr(data) == (stamp, tuple(vals))
+        clock = deserialize_message(cdr.clock_cdr(stamp), Clock)
         assert C.time_to_ns(clock.clock) == stamp
 
 
 def test_writers_keep_non_finite_values_for_the_readers_to_reject():
-    data = C.StateWriter('j').pack(5, math.nan, 0.0, 0.0)
+    data = cdr.StateWriter('j').pack(5, math.nan, 0.0, 0.0)
     with pytest.raises(C.ContractError, match='non-finite'):
-        C.read_state_cdr(data, 'j')
+        cdr.read_state_cdr(data, 'j')
 
 
 def test_wrong_lengths_are_refused_with_the_field_named():
     with pytest.raises(C.ContractError, match='2 values for position, of length 1'):
-        C.JointStateCdr(['j'], 1, 0, 0).pack(0, (1.0, 2.0))
+        cdr.JointStateCdr(['j'], 1, 0, 0).pack(0, (1.0, 2.0))
     with pytest.raises(C.ContractError, match='6 signals expected, got 5'):
-        C.SignalsWriter(C.CONTROLLER_SIGNALS).pack(0, [0.0] * 5)
+        cdr.SignalsWriter(C.CONTROLLER_SIGNALS).pack(0, [0.0] * 5)
 
 
 def test_check_stamp_age_and_future():

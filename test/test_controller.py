@@ -13,9 +13,9 @@ import math
 import numpy as np
 import pytest
 
-from eha_control.controller import (CascadeGains, cascade_law, discrete_poles, place_discrete,
+from eha_control.core.controller import (CascadeGains, cascade_law, discrete_poles, place_discrete,
                                     sigma_from_gains, sigma_law, zoh_model, ControllerConfig)
-from eha_control.model import EHAParams, rhs, sgn
+from eha_control.core.model import EHAParams, rhs, sgn
 
 RNG = np.random.default_rng(20201484)
 

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from eha_control import params as P
-from eha_control.controller import Controller, LawOutput, discrete_law
-from eha_control.model import EHAParams, ETDIntegrator
+from eha_control.core.controller import Controller, LawOutput, discrete_law
+from eha_control.core.model import EHAParams, ETDIntegrator
 
 
 def _controller(**changes: object) -> Controller:

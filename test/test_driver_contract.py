@@ -9,11 +9,12 @@ import threading
 import pytest
 
 from eha_control import params as P
-from eha_sim import wire
+from eha_sim.config import plant_config
+from eha_sim.device import wire
 from eha_sim.driver import Differentiator, Driver, DriverError, SimDriver
 from eha_sim.plant import Plant
 from eha_sim.safety import SafetyConfig, SafetyLayer
-from eha_sim.udp_driver import UdpDriver
+from eha_sim.device.udp_driver import UdpDriver
 
 
 def test_wire_round_trip_and_rejection():
@@ -117,7 +118,7 @@ def test_safe_hold_current_and_lockstep_without_watchdog():
 
 
 def test_sim_driver_is_the_plant():
-    cfg = P.plant_config(P.load_params(None)['eha_sim'])
+    cfg = plant_config(P.load_params(None)['eha_sim'])
     d = SimDriver(cfg)
     assert isinstance(d, Driver)
     p = Plant(cfg)
@@ -138,7 +139,7 @@ def test_differentiator():
 
 
 def test_udp_driver_against_emulator_on_loopback():
-    from eha_sim.emulator import Emulator
+    from eha_sim.device.emulator import Emulator
 
     values = P.load_params(None)['eha_sim']
     emu = Emulator(values, '127.0.0.1', 0)

@@ -1,5 +1,5 @@
-"""The swap: the UDP driver node (``eha_sim.driver_node``) against the device emulator
-(``eha_sim.emulator``, the plant model in real time on 127.0.0.1) in real processes.
+"""The swap: the UDP driver node (``eha_sim.ros.driver_node``) against the device emulator
+(``eha_sim.device.emulator``, the plant model in real time on 127.0.0.1) in real processes.
 
 * ``eha run --plant emulator``: controller, reference and monitor unchanged, the loop tracks;
 * device faults: the emulator killed (SIGKILL) -> safe state (0 A), an error log line, an
@@ -32,7 +32,7 @@ def test_eha_run_plant_emulator_tracks(tmp_path):
     values = params_with(('eha_sim.seed=3', 'eha_reference.profile=step'),
                          base=REPO / 'config' / 'eha.yaml')
     pf = write_params(tmp_path / 'p.yaml', values)
-    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'run', '--params', str(pf),
                         '--plant', 'emulator', '--duration', str(DURATION), '--json',
                         '--no-record'], env=env(54), cwd=REPO, capture_output=True, text=True,
                        timeout=120)
@@ -50,7 +50,7 @@ def test_eha_run_plant_emulator_tracks(tmp_path):
 
 
 def _emulator(tmp_path, pf, port, name, *extra):
-    return Proc(name, [sys.executable, '-m', 'eha_sim.emulator', '--params', str(pf),
+    return Proc(name, [sys.executable, '-m', 'eha_sim.device.emulator', '--params', str(pf),
                        '--port', str(port), *extra], 55, tmp_path)
 
 
@@ -81,7 +81,7 @@ def test_driver_faults_safe_state_and_recovery(tmp_path):
     pf = write_params(tmp_path / 'p.yaml', values)
     port = free_udp_port()
     procs = [_emulator(tmp_path, pf, port, 'emu1')]
-    drv = Proc.node('eha_driver', 'eha_sim.driver_node', pf, 55, tmp_path,
+    drv = Proc.node('eha_driver', 'eha_sim.ros.driver_node', pf, 55, tmp_path,
                     '-p', f'device_port:={port}', '-p', 'fault_holdoff:=0.3',
                     '-p', 'sensor_timeout:=0.05')  # (a loaded shared VM stalls the emulator)
     procs.append(drv)
@@ -141,7 +141,7 @@ def test_driver_faults_safe_state_and_recovery(tmp_path):
 def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path):
     values = params_with(STABLE_SETS + ('eha_sim.seed=6',))
     pf = write_params(tmp_path / 'p.yaml', values)
-    proc = subprocess.Popen([sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf),
+    proc = subprocess.Popen([sys.executable, '-m', 'eha_control.cli.main', 'run', '--params', str(pf),
                              '--plant', 'emulator', '--duration', '3', '--json', '--no-record',
                              '--log-dir', str(tmp_path / 'logs')],
                             env=env(60), cwd=REPO, stdout=subprocess.PIPE,
@@ -157,7 +157,7 @@ def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path):
                 break
             seen += line
         emu = [pid for pid, c in children(proc.pid).items()
-               if any(w.endswith(('eha_emulator', 'eha_sim.emulator')) for w in c.split()[:3])]
+               if any(w.endswith(('eha_emulator', 'eha_sim.device.emulator')) for w in c.split()[:3])]
         assert len(emu) == 1, (children(proc.pid), seen)
         import os
         import signal
@@ -182,14 +182,14 @@ def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path):
 
 
 def test_eha_run_emulator_is_realtime_only(capsys):
-    from eha_control.bringup import main
+    from eha_control.cli.run import main
 
     assert main(['--plant', 'emulator', '--mode', 'lockstep', '--no-record']) == 2
     assert 'real time only' in capsys.readouterr().err
 
 
 def test_process_specs_for_the_emulator(tmp_path):
-    from eha_control.bringup import process_specs
+    from eha_control.cli.bringup import process_specs
 
     specs = process_specs({'eha_sim': {'seed': 3, 'noise': False}}, lockstep=False,
                           duration=2.0, summary_file=tmp_path / 's.json', plant='emulator',
@@ -201,6 +201,6 @@ def test_process_specs_for_the_emulator(tmp_path):
                                                      'eha_sim.noise=false', '--set',
                                                      'eha_sim.seed=3'][-6:]
     drv = specs[1].command(tmp_path / 'p.yaml')
-    assert ('eha_driver_node' in drv[0] or 'eha_sim.driver_node' in drv) and \
+    assert ('eha_driver_node' in drv[0] or 'eha_sim.ros.driver_node' in drv) and \
         '__node:=eha_sim' in drv
     assert 'eha_sim:device_port:=47123' in drv and 'eha_sim:duration:=2.0' in drv

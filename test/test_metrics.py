@@ -1,4 +1,4 @@
-"""``eha_control.metrics``: the estimate's error figures on synthetic runs with a known
+"""``eha_control.core.metrics``: the estimate's error figures on synthetic runs with a known
 bias and noise, and why the settle time alone says little when the estimate is noisy."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eha_control.metrics import compute_metrics, estimate_error_text
+from eha_control.core.metrics import compute_metrics, estimate_error_text
 
 
 def _metrics(mL_hat, mL, t):

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from eha_control.model import EHAParams, ETDIntegrator, expm, linear_matrix, rhs, rk4_step
-from eha_control.offline import simulate
+from eha_control.core.model import EHAParams, ETDIntegrator, expm, linear_matrix, rhs, rk4_step
+from eha_control.analysis.offline import simulate
 from eha_control.params import config_path, load_params, parse_override
 
 

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from eha_control.model import EHAParams, rhs
-from eha_control.observer import LoadObserver, ObserverGains
-from eha_control.offline import simulate
+from eha_control.core.model import EHAParams, rhs
+from eha_control.core.observer import LoadObserver, ObserverGains
+from eha_control.analysis.offline import simulate
 from eha_control.params import config_path, load_params, parse_override
 
 

@@ -18,7 +18,7 @@ def write(tmp_path: Path, text: str) -> Path:
 
 
 def eha_sim(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, '-m', 'eha_control.cli', 'sim', '--duration', '0.05',
+    return subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'sim', '--duration', '0.05',
                            *args], capture_output=True, text=True, timeout=60, check=False)
 
 
@@ -114,9 +114,9 @@ def test_node_local_overrides_only_where_a_node_takes_them() -> None:
 
 
 def test_eha_run_refuses_the_values_it_sets_itself() -> None:
-    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--set',
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'run', '--set',
                         'eha_sim.duration=3.0'], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and 'set by eha run itself (use --duration)' in r.stderr, r.stderr
-    r = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'run', '--delay', '0'],
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'run', '--delay', '0'],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and '--delay must be an integer in [1, 10]' in r.stderr, r.stderr

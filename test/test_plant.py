@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from eha_control.model import EHAParams, ETDIntegrator
+from eha_control.core.model import EHAParams, ETDIntegrator
 from eha_sim.plant import LoadProfile, Plant, PlantConfig, SensorNoise, SensorNoiseConfig
 
 

@@ -144,13 +144,13 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     import subprocess
     import sys
 
-    from eha_control.offline import simulate
+    from eha_control.analysis.offline import simulate
     from eha_control.params import config_path, load_params
 
     env = ros_env(free_domain())
     bag = tmp_path / 'bag'
     p = subprocess.run(
-        [sys.executable, '-m', 'eha_control.cli', 'run', '--mode', 'lockstep', '--duration',
+        [sys.executable, '-m', 'eha_control.cli.main', 'run', '--mode', 'lockstep', '--duration',
          '0.5', '--bag', str(bag), '--json', '--log-dir', str(tmp_path / 'logs'), *extra],
         env=env, capture_output=True, text=True,
         timeout=150, cwd=tmp_path)
@@ -188,7 +188,7 @@ def test_ground_truth_subscription_waits_for_the_loop_topics_then_times_out(tmp_
     import subprocess
     import sys
 
-    p = subprocess.Popen([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
+    p = subprocess.Popen([sys.executable, '-m', 'eha_control.ros.recorder_node', '--ros-args',
                           '-p', f'output_dir:={tmp_path / "bag"}', '-p', 'match_timeout_s:=0.5',
                           '-p', 'stop_after_s:=1.5'], env=ros_env(free_domain()),
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -207,7 +207,7 @@ def test_bad_parameter_is_a_fatal_start_up_error(tmp_path: Path, param: str, tex
     import subprocess
     import sys
 
-    p = subprocess.run([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
+    p = subprocess.run([sys.executable, '-m', 'eha_control.ros.recorder_node', '--ros-args',
                         '-p', f'output_dir:={tmp_path / "bag"}', '-p', param],
                        env=ros_env(free_domain()), capture_output=True, text=True,
                        timeout=60)
@@ -221,7 +221,7 @@ def test_existing_output_dir_is_refused(tmp_path: Path):
     import sys
 
     (tmp_path / 'bag').mkdir()
-    p = subprocess.run([sys.executable, '-m', 'eha_control.recorder_node', '--ros-args',
+    p = subprocess.run([sys.executable, '-m', 'eha_control.ros.recorder_node', '--ros-args',
                         '-p', f'output_dir:={tmp_path / "bag"}'],
                        env=ros_env(free_domain()), capture_output=True, text=True,
                        timeout=60)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eha_control.reference import Constant, PaperSine, SmoothStep, make_reference
+from eha_control.core.reference import Constant, PaperSine, SmoothStep, make_reference
 
 
 @pytest.mark.parametrize('ref', [PaperSine(), PaperSine(0.01, 3.0, 4.0),

@@ -13,9 +13,11 @@ import pytest
 
 pytest.importorskip('rosbags')
 
-from eha_control import report  # noqa: E402
+from eha_control.analysis import report  # noqa: E402
+from eha_control.bag import run_data  # noqa: E402
+from eha_control.cli.report import main as report_main  # noqa: E402
 from eha_control.bag import BagWriter, contract_qos  # noqa: E402
-from eha_control.offline import simulate  # noqa: E402
+from eha_control.analysis.offline import simulate  # noqa: E402
 from eha_control.params import config_path, load_params  # noqa: E402
 from eha_msgs_py import contract as C  # noqa: E402
 
@@ -165,7 +167,7 @@ def test_hardware_bag_has_no_ground_truth_panels(tmp_path: Path, run, monkeypatc
     res, _ = run
     bag = write_run_bag(tmp_path / 'hw', res, mode='hardware', ns='/arm')
     calls = {}
-    from eha_control import plots
+    from eha_control.analysis import plots
 
     real = plots.paper_figure
 
@@ -195,7 +197,7 @@ def test_truncated_bag_never_crashes_the_report(tmp_path: Path, run, frac: float
     bad = tmp_path / 'bad'
     bad.mkdir()
     (bad / 'bad.mcap').write_bytes(data[: int(len(data) * frac)])
-    rc = report.main([str(bad), '--json'])
+    rc = report_main([str(bad), '--json'])
     assert rc in (0, 1)
     m = json.loads((bad / 'report' / 'metrics.json').read_text())
     assert m['bag_intact'] is False
@@ -207,18 +209,18 @@ def test_truncated_bag_never_crashes_the_report(tmp_path: Path, run, frac: float
 def test_report_cli_json_and_errors(tmp_path: Path, run, capsys: pytest.CaptureFixture[str]):
     res, _ = run
     bag = write_run_bag(tmp_path / 'b', res)
-    assert report.main([str(bag), '--json', '--out', str(tmp_path / 'o')]) in (0, 1)
+    assert report_main([str(bag), '--json', '--out', str(tmp_path / 'o')]) in (0, 1)
     m = json.loads(capsys.readouterr().out)
     assert set(res.metrics) <= set(m)
     assert all(not (isinstance(v, float) and math.isnan(v)) for v in m.values())
-    assert report.main([str(tmp_path / 'nope')]) == 2
-    assert report.main([str(bag)]) in (0, 1)
+    assert report_main([str(tmp_path / 'nope')]) == 2
+    assert report_main([str(bag)]) in (0, 1)
     out = capsys.readouterr().out
     assert 'RMS e1' in out and 'figure:' in out
 
 
 def test_report_without_matplotlib_skips_the_plot(tmp_path: Path, run, monkeypatch):
-    from eha_control import plots
+    from eha_control.analysis import plots
 
     res, _ = run
     bag = write_run_bag(tmp_path / 'b', res)
@@ -234,8 +236,8 @@ def test_two_namespaces_need_ns(tmp_path: Path, run):
     write_run_bag(bag, res, ns='/a')
     # a second run in another namespace, written into a copy next to it
     with pytest.raises(ValueError, match='--ns'):
-        report._match_topics(['/a/joint_states', '/b/joint_states'], None)
-    assert report._match_topics(['/a/joint_states', '/b/joint_states'], 'b') == {
+        run_data.match_topics(['/a/joint_states', '/b/joint_states'], None)
+    assert run_data.match_topics(['/a/joint_states', '/b/joint_states'], 'b') == {
         'joint_states': '/b/joint_states'}
     m = report.write_report(bag, ns='a')
     assert m['samples_used'] == len(res.t)

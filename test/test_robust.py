@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eha_control.offline import simulate
+from eha_control.analysis.offline import simulate
 from eha_control.params import load_params, parse_override
-from eha_control.robust import DRAWN, draw_factors, main, simulate_batch, summary
+from eha_control.analysis.robust import DRAWN, draw_factors, simulate_batch, summary
+from eha_control.cli.robust import main
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 

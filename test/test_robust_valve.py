@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from eha_control import offline
-from eha_control.controller import Controller, ControllerConfig
-from eha_control.linear import closed_loop_jacobian, spectral_radius
-from eha_control.model import EHAParams
+from eha_control.analysis import offline
+from eha_control.core.controller import Controller, ControllerConfig
+from eha_control.analysis.linear import closed_loop_jacobian, spectral_radius
+from eha_control.core.model import EHAParams
 from eha_control.params import config_path, controller_config, load_params, parse_override
 
 _P = EHAParams()
@@ -152,7 +152,7 @@ def test_estimator_state_round_trips() -> None:
 
 
 def test_check_reports_the_loop_radius_apart_from_the_estimator() -> None:
-    from eha_control.linear import robust_radius
+    from eha_control.analysis.linear import robust_radius
 
     on = robust_radius(params(), 1, points=2)
     off = robust_radius(params('eha_controller.flow_adapt=false'), 1, points=2)

@@ -11,11 +11,13 @@ import pytest
 pytest.importorskip('rclpy')
 
 from eha_control import params as P  # noqa: E402
-from eha_control.bringup import choose_domain_id, process_specs, ros_arg  # noqa: E402
-from eha_control.controller_node import ReferenceBuffer  # noqa: E402
-from eha_control.reference import PaperSine  # noqa: E402
-from eha_control.ros_params import Throttle, descriptor, param_sources  # noqa: E402
-from eha_sim.sim_node import RttHistogram  # noqa: E402
+from eha_control.cli.bringup import choose_domain_id, process_specs, ros_arg  # noqa: E402
+from eha_control.ros.controller_node import ReferenceBuffer  # noqa: E402
+from eha_control.core.reference import PaperSine  # noqa: E402
+from eha_control.ros.parameters import descriptor, param_sources  # noqa: E402
+from eha_control.ros.runtime import Throttle  # noqa: E402
+from eha_sim.ros.sim_node import RttHistogram  # noqa: E402
+from eha_msgs_py import cdr  # noqa: E402
 
 DT = 1_000_000
 
@@ -139,6 +141,8 @@ def test_domain_and_throttle():
 def test_signals_from_cdr_match_the_message():
     from rclpy.serialization import serialize_message
 
+    from eha_msgs_py import cdr
+
     from eha_msgs_py import contract as C
 
     for names, values, frame in ((C.GROUND_TRUTH_SIGNALS, [0.01, -0.2, 3.0e6, 98.0, 1.5], ''),
@@ -147,9 +151,9 @@ def test_signals_from_cdr_match_the_message():
         msg = C.make_signals(1_234_567_890_123, names, values)
         msg.header.frame_id = frame
         data = serialize_message(msg)
-        assert C.read_signals_cdr(data) == (1_234_567_890_123, tuple(values))
+        assert cdr.read_signals_cdr(data) == (1_234_567_890_123, tuple(values))
         with pytest.raises(C.ContractError):
-            C.read_signals_cdr(data[:40])
+            cdr.read_signals_cdr(data[:40])
 
 
 def test_cdr_readers_match_the_message_readers():
@@ -161,24 +165,24 @@ def test_cdr_readers_match_the_message_readers():
 
     st = C.make_state(123_456_789_012, 'eha_joint', 0.01, -0.2, 55.5)
     st.header.frame_id = 'base'
-    assert C.read_state_cdr(serialize_message(st), 'eha_joint') == C.read_state(st, 'eha_joint')
+    assert cdr.read_state_cdr(serialize_message(st), 'eha_joint') == C.read_state(st, 'eha_joint')
     cmd = C.make_command(5_000_000, 'eha_joint', 0.0123)
-    assert C.read_command_cdr(serialize_message(cmd), 'eha_joint') == C.read_command(
+    assert cdr.read_command_cdr(serialize_message(cmd), 'eha_joint') == C.read_command(
         cmd, 'eha_joint')
     rng = random.Random(1)
     ref = C.make_reference(10**12 + 7, DT, 'eha_joint',
                            [tuple(rng.uniform(-1, 1) for _ in range(4)) for _ in range(20)])
-    assert C.read_reference_cdr(serialize_message(ref), 'eha_joint') == C.read_reference(
+    assert cdr.read_reference_cdr(serialize_message(ref), 'eha_joint') == C.read_reference(
         ref, 'eha_joint')
     ref.joint_names = ['other', 'eha_joint']  # two joints: the right column is picked
     for pt in ref.points:
         pt.positions, pt.velocities = [9.0, pt.positions[0]], [9.0, pt.velocities[0]]
         pt.accelerations, pt.effort = [9.0, pt.accelerations[0]], [9.0, pt.effort[0]]
-    assert C.read_reference_cdr(serialize_message(ref), 'eha_joint') == C.read_reference(
+    assert cdr.read_reference_cdr(serialize_message(ref), 'eha_joint') == C.read_reference(
         ref, 'eha_joint')
     for bad in (C.make_state(1, 'other', 0.0, 0.0, 0.0),
                 C.make_state(1, 'eha_joint', math.nan, 0.0, 0.0)):
         with pytest.raises(C.ContractError):
-            C.read_state_cdr(serialize_message(bad), 'eha_joint')
+            cdr.read_state_cdr(serialize_message(bad), 'eha_joint')
     with pytest.raises(C.ContractError):
-        C.read_reference_cdr(serialize_message(ref)[:100], 'eha_joint')
+        cdr.read_reference_cdr(serialize_message(ref)[:100], 'eha_joint')

@@ -14,7 +14,7 @@ from ros_util import (MODULES, REPO, STABLE_SETS, Listener, domain, eha_run_cmd,
 
 pytest.importorskip('rclpy')
 
-from eha_control import offline  # noqa: E402
+from eha_control.analysis import offline  # noqa: E402
 from eha_msgs_py import contract as C  # noqa: E402
 
 DURATION = 1.0
@@ -108,7 +108,7 @@ def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
     last_ns = (n - 1) * dt_ns
     with Listener(domain, [C.GROUND_TRUTH, C.CONTROLLER_STATE]) as lis:
         proc = NodeProcess('eha_composed', args, domain, tmp_path,
-                           module='eha_control.composed')
+                           module='eha_sim.ros.composed')
         try:
             def has_last(msgs):
                 return any(C.time_to_ns(m.header.stamp) == last_ns for m in msgs)

@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import shutil
 import time
-from pathlib import Path
 
 import pytest
 
@@ -16,7 +15,8 @@ from ros_util import PAPER, NodeProcess, domain  # noqa: F401
 
 pytest.importorskip('rclpy')
 
-from eha_control.ros_params import REALTIME_PRIORITY, apply_realtime_priority  # noqa: E402
+from eha_control.params.node_local import REALTIME_PRIORITY  # noqa: E402
+from eha_control.ros.runtime import apply_realtime_priority  # noqa: E402
 
 
 def _policies(pid: int) -> dict[int, tuple[int, int]]:
@@ -84,7 +84,7 @@ def test_refused_priority_warns_and_the_node_runs_normally(tmp_path, domain):
     from ros_util import ros_env
 
     log = tmp_path / 'sim.log'
-    cmd = (f'ulimit -r 0; exec {shlex.quote(sys.executable)} -m eha_sim.sim_node --ros-args '
+    cmd = (f'ulimit -r 0; exec {shlex.quote(sys.executable)} -m eha_sim.ros.sim_node --ros-args '
            f'--params-file {shlex.quote(str(PAPER))} -p realtime_priority:=7')
     with log.open('wb') as f:
         p = subprocess.Popen([capsh, '--drop=cap_sys_nice', '--', '-c', cmd],

@@ -67,8 +67,8 @@ def test_controller_input_fuzz_and_lost_states(tmp_path):
     values = params_with(STABLE_SETS + ('eha_reference.profile=constant',
                                         'eha_reference.position=0.002'))
     pf = write_params(tmp_path / 'p.yaml', values)
-    procs = [Proc.node('eha_controller', 'eha_control.controller_node', pf, DOMAIN, tmp_path),
-             Proc.node('eha_reference', 'eha_control.reference_node', pf, DOMAIN, tmp_path)]
+    procs = [Proc.node('eha_controller', 'eha_control.ros.controller_node', pf, DOMAIN, tmp_path),
+             Proc.node('eha_reference', 'eha_control.ros.reference_node', pf, DOMAIN, tmp_path)]
     report = {}
     try:
         with Listener(DOMAIN, [C.VALVE_COMMAND, C.DIAGNOSTICS, C.REFERENCE]) as lis:
@@ -149,7 +149,7 @@ def test_reference_start_only_from_a_valid_state(tmp_path):
     """The reference profile's t = 0 is the first *valid* joint_states sample: a bad one
     (NaN, unknown joint, a stamp 100 s ahead or behind) cannot shift or start it."""
     pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
-    ref = Proc.node('eha_reference', 'eha_control.reference_node', pf, 57, tmp_path)
+    ref = Proc.node('eha_reference', 'eha_control.ros.reference_node', pf, 57, tmp_path)
     try:
         with Listener(57, [C.REFERENCE]) as lis:
             pub = lis.publisher(C.JOINT_STATES)

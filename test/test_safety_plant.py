@@ -68,7 +68,7 @@ def _wait_diag(lis, key, pred, timeout=5.0):
 def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
     values = params_with(STABLE_SETS + ('eha_sim.seed=2',))
     pf = write_params(tmp_path / 'p.yaml', values)
-    sim = Proc.node('eha_sim', 'eha_sim.sim_node', pf, DOMAIN, tmp_path,
+    sim = Proc.node('eha_sim', 'eha_sim.ros.sim_node', pf, DOMAIN, tmp_path,
                     '-p', 'velocity_limit:=0.02', '-p', 'position_min:=-0.004',
                     '-p', f'summary_file:={tmp_path / "summary.json"}')
     report = {}
@@ -167,7 +167,7 @@ def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
 ], ids=['limits-crossed', 'safe-current-above-i_max', 'timeout-out-of-range'])
 def test_bad_safety_parameters_fail_at_start_up(tmp_path, rule, needle):
     pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
-    p = Proc.node('eha_sim', 'eha_sim.sim_node', pf, 53, tmp_path, *rule)
+    p = Proc.node('eha_sim', 'eha_sim.ros.sim_node', pf, 53, tmp_path, *rule)
     try:
         code = p.proc.wait(30)
     finally:
@@ -178,7 +178,7 @@ def test_bad_safety_parameters_fail_at_start_up(tmp_path, rule, needle):
 
 def test_driver_node_refuses_lockstep(tmp_path):
     pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
-    p = Proc.node('eha_driver', 'eha_sim.driver_node', pf, 53, tmp_path, lockstep=True)
+    p = Proc.node('eha_driver', 'eha_sim.ros.driver_node', pf, 53, tmp_path, lockstep=True)
     try:
         code = p.proc.wait(30)
     finally:

@@ -54,7 +54,7 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     pf = write_params(tmp_path / 'p.yaml', values)
     bag = tmp_path / 'bag'
     logs = tmp_path / 'logs'
-    cmd = [sys.executable, '-m', 'eha_control.cli', 'run', '--params', str(pf), '--mode',
+    cmd = [sys.executable, '-m', 'eha_control.cli.main', 'run', '--params', str(pf), '--mode',
            'realtime', '--duration', str(DURATION), '--bag', str(bag), '--log-dir', str(logs),
            '--json']
     proc = subprocess.Popen(cmd, env=env(DOMAIN), cwd=REPO, stdout=subprocess.PIPE,

@@ -12,14 +12,14 @@ PAPER = ['--params', 'config/paper.yaml', '--rate', '50000', '--delay', '0']
 
 
 def sim(*args: str) -> dict:
-    proc = subprocess.run([sys.executable, '-m', 'eha_control.cli', 'sim', '--json', *args],
+    proc = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'sim', '--json', *args],
                           capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode in (0, 1), proc.stderr
     return json.loads(proc.stdout)
 
 
 def check(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, '-m', 'eha_control.cli', 'check', *args, '--json'],
+    return subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'check', *args, '--json'],
                           capture_output=True, text=True, timeout=120, check=False)
 
 
@@ -47,7 +47,7 @@ def test_1khz_design_nominal(case: int, limit: float) -> None:
 @pytest.mark.parametrize('name', ['alpha', 'gamma', 'm'])
 @pytest.mark.parametrize('factor', [0.8, 1.2])
 def test_1khz_design_stable_with_plant_off_by_20_percent(name: str, factor: float) -> None:
-    from eha_control.model import EHAParams
+    from eha_control.core.model import EHAParams
 
     value = getattr(EHAParams(), name) * factor
     for case in (1, 2):

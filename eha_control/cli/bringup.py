@@ -1,0 +1,262 @@
+"""``eha run``'s orchestration: which processes, with which ROS arguments, and their lifetime.
+
+Every node runs as its own process, the way ``ros2 run`` would start it (the console script
+if it is on PATH, else ``python -m <module>``), with
+``--ros-args --params-file FILE -p <node>:<param>:=<value> ...`` (node-qualified, so a
+``--set`` beats the file's section).  The processes are a list of ``ProcessSpec``
+(``process_specs``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from eha_control import params as P
+
+__all__ = ['COMPOSED_PROCESS', 'PLANT_PROCESSES', 'RUN_OWNED', 'ProcessSpec', 'bound_udp_ports',
+           'choose_domain_id', 'cpu_now', 'cpu_seconds', 'die_with_parent', 'free_udp_port',
+           'log_tail', 'process_specs', 'ros_arg', 'stop_processes']
+
+
+#: the plant side: when it dies the run cannot go on (its end is still waited for)
+PLANT_PROCESSES = frozenset({'eha_sim', 'eha_emulator', 'eha_composed'})
+
+
+#: ``--one-process``: the process that holds the sim, controller and reference nodes
+COMPOSED_PROCESS = 'eha_composed'
+
+
+_STOP_SIGNALS = ((signal.SIGINT, 10.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0))
+
+
+@dataclass
+class ProcessSpec:
+    """One process of the bring-up."""
+
+    name: str  #: ROS node name (and params-file section)
+    executable: str  #: console script (``ros2 run eha_joint <executable>``)
+    module: str  #: ``python -m`` fallback
+    ros_args: list[str] = field(default_factory=list)  #: after ``--params-file FILE``
+    subscribes_ground_truth: bool = False  #: the sim waits for it before sample 0
+    ros: bool = True  #: False: not a ROS node (the emulator): ``--params FILE`` + ros_args
+
+    def command(self, params_file: Path) -> list[str]:
+        """The console script installed with this interpreter (else the one on PATH), else
+        ``python -m``: the way ``ros2 run`` would start it."""
+        here = Path(sys.executable).parent / self.executable
+        exe = str(here) if here.is_file() and os.access(here, os.X_OK) else shutil.which(
+            self.executable)
+        head = [exe] if exe else [sys.executable, '-m', self.module]
+        if not self.ros:
+            return [*head, '--params', str(params_file), *self.ros_args]
+        return [*head, '--ros-args', '--params-file', str(params_file), *self.ros_args]
+
+
+#: node-local parameters that ``eha run`` sets on its own: ``--set`` refuses them
+RUN_OWNED = {
+    'eha_sim.duration': 'use --duration',
+    'eha_sim.summary_file': 'it reads the sim summary from its log directory',
+    'eha_sim.wait_for_subscribers': 'it counts its monitor and the recorder',
+    'eha_controller.wait_for_subscribers': 'it counts its monitor and the recorder',
+    'eha_sim.use_sim_time': 'use --mode',
+    'eha_controller.use_sim_time': 'use --mode',
+    'eha_reference.use_sim_time': 'use --mode',
+}
+
+
+def ros_arg(node: str, name: str, value: Any) -> list[str]:
+    """``-p node:name:=value`` with the value written so rcl reads back its type."""
+    if isinstance(value, bool):
+        text = 'true' if value else 'false'
+    elif isinstance(value, float):
+        text = repr(value)
+        if 'e' not in text and '.' not in text and 'n' not in text:
+            text += '.0'
+    else:
+        text = str(value)
+    return ['-p', f'{node}:{name}:={text}']
+
+
+def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, duration: float,
+                  summary_file: Path, monitors: int = 1, record: Path | None = None,
+                  params_file: Path | None = None, plant: str = 'sim',
+                  device_port: int = 47800, one_process: bool = False,
+                  realtime_priority: int = 0, expect_samples: int = 0) -> list[ProcessSpec]:
+    """The node processes; ``overrides`` are the values given on the command line.
+
+    ``plant='emulator'``: the plant side is the UDP driver node (named ``eha_sim``, so the
+    file's ``eha_sim`` section and ``--set eha_sim.*`` reach it) talking to ``eha_emulator``
+    on ``device_port`` (the emulator runs the plant model of the same section).
+
+    ``expect_samples``: what the recorder waits for on stop (``joint_states`` samples; 0:
+    unknown).
+
+    ``one_process``: the three nodes run in one ``eha_composed`` process (one executor;
+    ``eha_sim.ros.composed``); its command line carries every node's ``-p node:name:=``
+    values, which rcl hands to the node of that name.  The plant must be the sim."""
+    if one_process and plant != 'sim':
+        msg = f'one_process needs the simulated plant, not {plant!r}'
+        raise ValueError(msg)
+    plant_spec = (ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.ros.sim_node') if plant == 'sim'
+                  else ProcessSpec('eha_sim', 'eha_driver_node', 'eha_sim.ros.driver_node',
+                                   ['-r', '__node:=eha_sim']))
+    specs = [
+        plant_spec,
+        ProcessSpec('eha_controller', 'eha_controller_node', 'eha_control.ros.controller_node'),
+        ProcessSpec('eha_reference', 'eha_reference_node', 'eha_control.ros.reference_node'),
+    ]
+    watchers = monitors + sum(s.subscribes_ground_truth for s in specs)
+    for s in specs:
+        s.ros_args += ros_arg(s.name, 'use_sim_time', lockstep)
+        if realtime_priority and s.name in ('eha_sim', 'eha_controller'):
+            s.ros_args += ros_arg(s.name, 'realtime_priority', realtime_priority)
+        for name, value in sorted(overrides.get(s.name, {}).items()):
+            s.ros_args += ros_arg(s.name, name, value)
+    # --- eha_recorder (issue 4, eha_control.cli.recording): one more process; the sim waits
+    # for its sim/ground_truth subscription, so the bag holds the run from sample 0.
+    if record is not None:
+        from eha_control.cli import recording
+
+        texts = [f"{n}.{k}={ros_arg(n, k, v)[1].split(':=', 1)[1]}"
+                 for n in sorted(overrides) for k, v in sorted(overrides[n].items())]
+        specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
+                                 recording.RECORDER_MODULE,
+                                 recording.recorder_args(record, params_file, texts,
+                                                         expect_samples),
+                                 subscribes_ground_truth=True))
+        watchers += 1
+    # --- end eha_recorder
+    sim = specs[0]
+    # the controller answers no sample before the same observers see its controller_state
+    ctrl = next(s for s in specs if s.name == 'eha_controller')
+    ctrl.ros_args += ros_arg('eha_controller', 'wait_for_subscribers', watchers)
+    if one_process:  # the node specs become one process (their -p values are node-prefixed)
+        from eha_sim.ros.composed import COMPOSED_NODES
+
+        loop = [s for s in specs if s.name in COMPOSED_NODES]
+        sim = ProcessSpec(COMPOSED_PROCESS, 'eha_composed', 'eha_sim.ros.composed',
+                          [a for s in loop for a in s.ros_args])
+        specs = [sim, *(s for s in specs if s.name not in COMPOSED_NODES)]
+    sim.ros_args += ros_arg('eha_sim', 'duration', float(duration))
+    sim.ros_args += ros_arg('eha_sim', 'summary_file', str(summary_file))
+    sim.ros_args += ros_arg('eha_sim', 'wait_for_subscribers', watchers)
+    if plant == 'emulator':  # --- the device emulator (issue 5): not a ROS node, first
+        sim.ros_args += ros_arg('eha_sim', 'device_port', device_port)
+        # the emulator is a Python process on a shared machine, not real-time firmware:
+        # allow it stalls of up to 50 ms before its silence counts as a device fault
+        sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
+        emu = ['--port', str(device_port)]
+        for name, value in sorted(overrides.get('eha_sim', {}).items()):
+            if name not in P.SCHEMA['eha_sim']:
+                continue  # node-local (safety, scheduling): the driver node's, not the device's
+            text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
+            emu += ['--set', f'eha_sim.{name}={text}']
+        specs.insert(0, ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.device.emulator', emu,
+                                    ros=False))
+    return specs
+
+
+def free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return int(s.getsockname()[1])
+
+
+def bound_udp_ports() -> set[int]:
+    """UDP ports bound on this host (from /proc): the DDS ports of the domains in use."""
+    ports: set[int] = set()
+    for f in ('/proc/net/udp', '/proc/net/udp6'):
+        try:
+            lines = Path(f).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            parts = line.split()
+            if len(parts) > 1 and ':' in parts[1]:
+                ports.add(int(parts[1].rsplit(':', 1)[1], 16))
+    return ports
+
+
+def choose_domain_id() -> int:
+    """A ROS_DOMAIN_ID whose DDS discovery/user ports nobody has bound here (1-100)."""
+    bound = bound_udp_ports()
+    start = os.getpid() % 100
+    for i in range(100):
+        d = 1 + (start + i) % 100
+        base = 7400 + 250 * d
+        if not any(p in bound for p in range(base, base + 250)):
+            return d
+    return 1 + start
+
+
+def cpu_now(procs: dict[str, subprocess.Popen]) -> dict[str, float | None]:
+    """CPU seconds so far of each node process and of this one (the monitor)."""
+    cpu = {n: cpu_seconds(p.pid) for n, p in procs.items()}
+    cpu['eha_run'] = cpu_seconds(os.getpid())
+    return cpu
+
+
+def cpu_seconds(pid: int) -> float | None:
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def stop_processes(procs: dict[str, subprocess.Popen[bytes]]) -> None:
+    """End every process (SIGINT, then SIGTERM, then SIGKILL).  The recorder goes first,
+    while the nodes still run: a reliable reader that fell behind is repaired from the
+    writers' history, which ends with the writer, so the recorder drains (its own SIGINT
+    handling) before the publishers go."""
+    from eha_control.cli.recording import RECORDER_NODE
+
+    first = {n: p for n, p in procs.items() if n == RECORDER_NODE}
+    if first:
+        _stop_all(first)
+    _stop_all({n: p for n, p in procs.items() if n not in first})
+
+
+def _stop_all(procs: dict[str, subprocess.Popen[bytes]]) -> None:
+    for sig, wait in _STOP_SIGNALS:
+        alive = [p for p in procs.values() if p.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + wait
+        while time.monotonic() < end and any(p.poll() is None for p in alive):
+            time.sleep(0.05)
+
+
+def die_with_parent() -> None:
+    """In the child, before exec: SIGTERM it if ``eha run`` dies without stopping it
+    (SIGKILL, crash), so no node outlives its bring-up (Linux; elsewhere a no-op)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def log_tail(path: Path, lines: int = 15) -> str:
+    try:
+        text = path.read_text(encoding='utf-8', errors='replace').splitlines()
+    except OSError:
+        return ''
+    return '\n'.join(text[-lines:])

@@ -1,0 +1,170 @@
+"""On-line estimate of the valve-flow gain theta (issue 7, part 3) — pure Python, no ROS.
+
+The law of eq. (11) divides the wanted flow q by the *model's* gamma kv sqrt(Ps - sgn(u) x3).
+If the real valve gain or supply pressure differ, the plant receives theta q instead of q:
+
+    x3' = -alpha x2 - beta x3 + theta q_m,    q_m = gamma kv sqrt(Ps - sgn(u) x3) u   (model)
+
+and since the feed-forward q_d ~ alpha x1d' carries the motion, a 20 % error in theta is a
+20 % velocity error that the 20 rad/s position loop turns into ~1 mm.  ``FlowGainEstimator``
+estimates theta and the controller divides by it (u = q / (theta_hat gamma kv sqrt(...)))
+and predicts with it (the flow of the commands in flight is theta_hat q_m).
+
+Regression.  Over one sample interval [k-1, k] the pressure equation integrates to
+
+    (x3_k - x3_{k-1}) + T (beta x3 + alpha x2)_avg  =  theta Q_{k-1},  Q = T q_m(u_hold, x3_avg)
+
+(trapezoid averages of the measured x2, x3; u_hold is the command that acted over the
+interval: the oldest command in flight with delay compensation, else the previous one).  The
+per-sample form is useless as it stands — 15 kPa of pressure noise against T q ~ 3 kPa of
+flow — so both sides go through the same first-order filter F(z) = 1 / (1 - e^{-lambda T}
+z^{-1}) (time constant 1/lambda, ``flow_adapt_filter``):
+
+    Y_k = e^{-lambda T} Y_{k-1} + [left side],    Phi_k = e^{-lambda T} Phi_{k-1} + Q_{k-1}
+
+The filter telescopes the pressure differences, so Y carries ~one sample of pressure noise
+(15 kPa) while Phi grows to ~q / lambda (~1.5e8 Pa at 1 Hz, 15 mm): Y = theta Phi has a
+noise-to-signal ratio ~1e-4.  Velocity enters through alpha x2 (measured, trapezoid
+integrated), position not at all, so the 35 um position noise does not enter.
+
+The trapezoid integral of x2 misses part of the 914 Hz ringing inside each interval (the
+mode turns by ~330 degrees per sample); what is left after the filter is, to ~4e-4 of Phi,
+proportional to the change of the commanded flow, c (Phi_k - Phi_{k-1}) (c ~ -0.12 samples
+for this plant; it depends on the plant's hydraulic frequency, so it is estimated rather than
+computed).  Left alone it biases theta_hat by ~0.5 % while the motion starts, which costs the
+nominal case ~0.5 um RMS.  So the regression has two unknowns,
+
+    Y = theta Phi + c (Phi_k - Phi_{k-1}),
+
+solved by weighted recursive least squares (2 x 2 covariance P, started and capped at P_MAX;
+weight |phi|^2 / (|phi|^2 + EXC_SQ), so the starts and reversals of the motion, where the
+hydraulic ringing is large against the flow, count little) with forgetting at rate ``flow_adapt_rate`` in proportion to the excitation, and, in proportion to
+its absence (w = Phi0^2 / (|phi|^2 + Phi0^2), Phi0 = 1 % of the largest flow / lambda),
+leakage of theta_hat to 1, c to 0 and P at rate ``flow_adapt_leak``.  While moving the
+leakage is ~0 and does not bias the estimate; at rest, where the regression is zero, it makes
+every estimator state contract (eigenvalues 1 - leak T < 1), so ``eha check``, which
+linearises at rest with the estimator's memory in the state (``state``), stays honest.
+
+The estimate also absorbs a plant alpha differing from the model's (x2 = theta q / alpha_p),
+and the Ps error only up to the +-1.5 % variation of sqrt(Ps_p - s x3) / sqrt(Ps - s x3) with
+x3.  The pressure equation has no load term, so the estimator and the load observer of
+eq. (18) (mechanical equation only) do not see each other's errors.
+"""
+
+from __future__ import annotations
+
+import math
+
+from eha_control.core.model import EHAParams
+
+__all__ = ['FlowGainEstimator', 'STATE_EPS', 'THETA_MAX', 'THETA_MIN']
+
+THETA_MIN, THETA_MAX = 0.25, 4.0
+#: excitation floor (Phi0 / scale)^2 of the leakage: Phi0 = 1 % of (largest flow) / lambda
+PHI0_SQ = 1e-4
+#: covariance of theta_hat at the start and its cap (no wind-up while standing still)
+P_MAX = 1.0e3
+#: the nuisance regressor (Phi_k - Phi_{k-1}) is scaled up so both are ~1
+G_SCALE = 20.0
+C_MAX = 10.0
+#: weighted least squares: a sample counts with weight |phi|^2 / (|phi|^2 + EXC_SQ), i.e. the
+#: data below ~4 % of the largest flow (starting, reversing) count little; there the
+#: hydraulic ringing is large against the flow and would throw theta_hat off (m x0.8: the
+#: mode at ~1 kHz aliases to a few Hz; 20 um RMS e1 without this weighting, 11 um with it)
+EXC_SQ = 1.6e-3
+
+#: perturbation sizes of the entries of ``FlowGainEstimator.state`` (for ``eha check``)
+STATE_EPS = (1e-6, 1e-4, 1.0, 1.0, 1e-6, 1e-6, 1e-6, 1e-5, 1.0, 1e-7)
+
+
+class FlowGainEstimator:
+    """theta_hat from the filtered pressure-equation regression (see the module docstring)."""
+
+    def __init__(self, model: EHAParams, dt: float, rate: float, filt: float, leak: float,
+                 i_max: float) -> None:
+        if not (rate > 0.0 and filt > 0.0 and leak >= 0.0 and dt > 0.0):
+            msg = f'flow_adapt needs rate > 0, filter > 0, leak >= 0; got {rate}, {filt}, {leak}'
+            raise ValueError(msg)
+        self.p = model
+        self.dt = dt
+        self._alpha, self._beta, self._ps = model.alpha, model.beta, model.Ps
+        self._valve_gain = model.valve_gain
+        self.lam = min(1.0, rate * dt)  #: forgetting 1 - lambda_f per sample (when excited)
+        self.sigma = min(1.0, leak * dt)
+        self.decay = math.exp(-filt * dt)
+        #: regressor scale: Phi / scale is ~1 at the largest flow
+        self.scale = model.valve_gain * math.sqrt(model.Ps) * i_max / filt
+        self.reset()
+
+    def reset(self) -> None:
+        self.theta = 1.0
+        self.c = 0.0
+        self.Y = 0.0
+        self.Phi = 0.0
+        self.P11, self.P12, self.P22 = P_MAX, 0.0, P_MAX
+        self.x2p = 0.0
+        self.x3p = 0.0
+        self.u_hold = 0.0
+        self._primed = False
+
+    @property
+    def state(self) -> tuple[float, ...]:
+        """(theta_hat, c, Y, Phi, P11, P12, P22, x2 and x3 of the previous sample, command
+        over the interval)."""
+        return (self.theta, self.c, self.Y, self.Phi, self.P11, self.P12, self.P22,
+                self.x2p, self.x3p, self.u_hold)
+
+    def set_state(self, values: tuple[float, ...] | list[float]) -> None:
+        (self.theta, self.c, self.Y, self.Phi, self.P11, self.P12, self.P22,
+         self.x2p, self.x3p, self.u_hold) = (float(v) for v in values)
+        self._primed = True
+
+    def update(self, y2: float, y3: float) -> float:
+        """Take the measured x2, x3 at sample k; return theta_hat to use at k."""
+        if self._primed:
+            # the estimator's state and constants in locals (a 1 kHz hot path); the
+            # arithmetic is term for term the regression of the module docstring
+            dt, alpha, beta, ps = self.dt, self._alpha, self._beta, self._ps
+            x3p, scale, decay = self.x3p, self.scale, self.decay
+            theta, c, sigma = self.theta, self.c, self.sigma
+            x3a = 0.5 * (x3p + y3)
+            lhs = (y3 - x3p) + dt * (beta * x3a + alpha * 0.5 * (self.x2p + y2))
+            u = self.u_hold
+            arg = ps - (x3a if u >= 0.0 else -x3a)
+            q = dt * self._valve_gain * math.sqrt(arg) * u if arg > 0.0 else 0.0
+            Y = self.Y = decay * self.Y + lhs
+            phi_prev = self.Phi
+            Phi = self.Phi = decay * phi_prev + q
+            f1 = Phi / scale
+            f2 = (Phi - phi_prev) / scale * G_SCALE
+            y = Y / scale
+            ex = f1 * f1 + f2 * f2
+            wd = math.sqrt(ex / (ex + EXC_SQ))
+            f1, f2, y = f1 * wd, f2 * wd, y * wd
+            p11, p12, p22 = self.P11, self.P12, self.P22
+            a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
+            den = 1.0 + f1 * a1 + f2 * a2
+            k1, k2 = a1 / den, a2 / den
+            e = y - theta * f1 - c * f2
+            w_rest = PHI0_SQ / (ex + PHI0_SQ)  # 1 standing still, ~0 while moving
+            th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
+            cc = c + k2 * e - sigma * c * w_rest
+            # covariance update; forgetting in proportion to excitation, decay at rest
+            g = (1.0 + self.lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
+            P11 = (p11 - k1 * a1) * g
+            P11 = P11 if P11 < P_MAX else P_MAX  # min(P_MAX, .), NaN -> P_MAX alike
+            P12 = (p12 - k1 * a2) * g
+            P22 = (p22 - k2 * a2) * g
+            P22 = P22 if P22 < P_MAX else P_MAX
+            lim = 0.99 * math.sqrt(P11 * P22)
+            self.P11, self.P22 = P11, P22
+            self.P12 = lim if P12 > lim else (-lim if P12 < -lim else P12)
+            self.theta = THETA_MIN if th < THETA_MIN else (THETA_MAX if th > THETA_MAX else th)
+            self.c = C_MAX if cc > C_MAX else (-C_MAX if cc < -C_MAX else cc)
+        self.x2p, self.x3p = y2, y3
+        self._primed = True
+        return self.theta
+
+    def hold(self, u: float) -> None:
+        """Record the command that acts over the coming interval [k, k+1)."""
+        self.u_hold = u
