@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from eha_control.core.backend import SCALAR
 from eha_control.core.model import EHAParams, ETDIntegrator
 
 __all__ = ['LoadProfile', 'Plant', 'PlantConfig', 'SensorNoise', 'SensorNoiseConfig']
@@ -98,64 +99,33 @@ class Plant:
         self.dt = 1.0 / cfg.rate_hz
         self.substeps = max(1, math.ceil(self.dt / cfg.max_step - 1e-9))
         self.h = self.dt / self.substeps
-        self._integ = ETDIntegrator(cfg.params, self.h)
-        self._load = cfg.load
+        load = cfg.load
+        self._mod_w = 2.0 * math.pi * load.mod_freq_hz if load.case == 2 else 0.0
+        self._advance = ETDIntegrator(cfg.params, self.h).build(SCALAR, self.substeps,
+                                                                 self._mod_w)
+        self._load = load
         self._d = cfg.params.d
         self.noise = SensorNoise(cfg.noise)
         self.k = 0  #: sample index
         self.x = cfg.x0
-        self.root_clamped = 0  #: substeps where Ps - sgn(u) x3 <= 0 (orifice root clamped)
 
     @property
     def t(self) -> float:
+        """Time of the current sample [s]."""
         return self.k * self.dt
 
     def tau_l(self, t: float, x1: float) -> float:
+        """The true load force [N] at time ``t`` and position ``x1``."""
         return self._load.amplitude(t) * math.sin(self._d * x1)
 
     def measure(self) -> tuple[float, float, float]:
+        """The sensors at the current sample (noise drawn once per sample)."""
         return self.noise.measure(*self.x)
 
     def advance(self, u: float) -> tuple[float, float, float]:
-        """Integrate one sample period with current ``u`` [A] (limited to +-i_max).
-
-        The substeps are ``ETDIntegrator.step`` written out with local variables (the hot
-        loop of every simulation); ``test_plant.py`` checks it equals the plain step exactly.
-        """
+        """Integrate one sample period with current ``u`` [A] (limited to +-i_max)."""
         lim = self.cfg.i_max
         u = lim if u > lim else (-lim if u < -lim else u)
-        x1, x2, x3 = self.x
-        integ = self._integ
-        (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = integ._e
-        (p00, p01), (p10, p11), (p20, p21) = integ._p1
-        (q00, q01), (q10, q11), (q20, q21) = integ._p2
-        inv_m, g, ps, d = integ._inv_m, integ._g, integ._ps, self._d
-        load = self._load
-        mL, case2 = load.mL, load.case == 2
-        w = 2.0 * math.pi * load.mod_freq_hz
-        t0, h = self.t, self.h
-        s = -1.0 if u < 0.0 else 1.0
-        sin, sqrt = math.sin, math.sqrt
-        clamped = 0
-        for i in range(self.substeps):
-            t = t0 + i * h
-            amp = mL * (1.0 + sin(w * t)) if case2 else mL
-            n2 = -amp * sin(d * x1) * inv_m
-            arg = ps - s * x3
-            n3 = g * sqrt(arg) * u if arg > 0.0 else 0.0
-            a1 = e00 * x1 + e01 * x2 + e02 * x3 + p00 * n2 + p01 * n3
-            a2 = e10 * x1 + e11 * x2 + e12 * x3 + p10 * n2 + p11 * n3
-            a3 = e20 * x1 + e21 * x2 + e22 * x3 + p20 * n2 + p21 * n3
-            amp = mL * (1.0 + sin(w * (t + h))) if case2 else mL
-            d2 = -amp * sin(d * a1) * inv_m - n2
-            arg = ps - s * a3
-            d3 = (g * sqrt(arg) * u if arg > 0.0 else 0.0) - n3
-            x1 = a1 + q00 * d2 + q01 * d3
-            x2 = a2 + q10 * d2 + q11 * d3
-            x3 = a3 + q20 * d2 + q21 * d3
-            if ps - s * x3 <= 0.0:
-                clamped += 1
-        self.root_clamped += clamped
+        self.x = self._advance(*self.x, u, self.t, 0.0, self._load.mL)
         self.k += 1
-        self.x = (x1, x2, x3)
         return self.x

@@ -8,28 +8,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from eha_control.analysis.compare import ripple
+from eha_control.analysis.offline import simulate
+from eha_control.core import laws
 from eha_control.core.baselines import (
     DisturbanceObserver,
     DOBController,
     PIDController,
     _pid_sampled,
-    discrete_flat_law,
-    flat_law,
     make_controller,
     pid_gains,
     pid_target_poles,
 )
-from eha_control.analysis.compare import ripple
-from eha_control.core.controller import (
-    CascadeGains,
-    Controller,
-    cascade_law,
-    discrete_law,
-    sigma_from_gains,
-    sigma_law,
-)
+from eha_control.core.controller import Controller
+from eha_control.core.laws import CascadeGains, sigma_from_gains
 from eha_control.core.model import EHAParams
-from eha_control.analysis.offline import simulate
 from eha_control.params import ParamError, check, load_params, parse_override
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
@@ -46,30 +39,38 @@ def _states(n: int, seed: int = 1) -> list[tuple[float, ...]]:
     return out
 
 
-@pytest.mark.parametrize('state', _states(20))
-def test_flat_law_is_sigma_law_and_cascade_law(state: tuple) -> None:
-    x1, x2, x3, ref, mL, s = state
-    tau, tau_dot = mL * math.sin(P.d * x1), mL * math.cos(P.d * x1) * P.d * x2
+def _all_laws() -> list[tuple[str, object]]:
     g = CascadeGains(150.0, 2500.0, 8000.0)
-    sig = sigma_from_gains(g)
-    u, bracket = flat_law(P, sig, x1, x2, x3, ref, tau, tau_dot, s)
-    ref_sigma = sigma_law(P, sig, x1, x2, x3, ref, mL, s)
-    ref_cascade = cascade_law(P, g, x1, x2, x3, ref, mL, s)
-    assert u == pytest.approx(ref_sigma.u, rel=1e-12, abs=1e-15)
-    assert bracket == pytest.approx(ref_sigma.bracket, rel=1e-12)
-    assert u == pytest.approx(ref_cascade.u, rel=1e-9, abs=1e-14)
+    return [('cascade', laws.cascade_law(P, g)), ('sigma', laws.sigma_law(P, sigma_from_gains(g))),
+            ('discrete', laws.discrete_law(P, (3.1e9, 2.2e7, 0.4), 1e-3))]
 
 
-@pytest.mark.parametrize('state', _states(10, seed=2))
-def test_discrete_flat_law_is_discrete_law(state: tuple) -> None:
-    x1, x2, x3, ref, mL, s = state
-    gain, dt = (3.1e9, 2.2e7, 0.4), 1e-3
-    tau_d = mL * math.sin(P.d * ref[0])
-    tau_d1 = mL * math.cos(P.d * ref[0]) * P.d * ref[1]
-    u, bracket = discrete_flat_law(P, gain, dt, x1, x2, x3, ref, tau_d, tau_d1, s)
-    want = discrete_law(P, gain, dt, x1, x2, x3, ref, mL, s)
-    assert u == pytest.approx(want.u, rel=1e-12, abs=1e-15)
-    assert bracket == pytest.approx(want.bracket, rel=1e-12)
+@pytest.mark.parametrize('state', _states(10))
+@pytest.mark.parametrize(('name', 'law'), _all_laws())
+def test_a_lumped_load_enters_the_laws_like_the_sine_load(state: tuple, name: str,
+                                                          law: object) -> None:
+    """The DOB's lumped force (bias) and the observer's sine load (amp) are one load model,
+    tau_L = bias + amp sin(d x): where the load's rate term vanishes (x2 = 0 for the laws that
+    differentiate tau_L along the state, x1d' = 0 for the discrete one, which takes it along
+    the reference), bias = amp sin(d x) gives the same current."""
+    x1, _x2, x3, ref, mL, s = state
+    x2 = 0.0 if name != 'discrete' else _x2
+    if name == 'discrete':
+        ref = (ref[0], 0.0, ref[2], ref[3])
+    where = ref[0] if name == 'discrete' else x1
+    tau = mL * math.sin(P.d * where)
+    with_amp = law(x1, x2, x3, *ref, 0.0, mL, s)
+    with_bias = law(x1, x2, x3, *ref, tau, 0.0, s)
+    assert with_bias[0] == pytest.approx(with_amp[0], rel=1e-12, abs=1e-15)
+    assert with_bias[1] == pytest.approx(with_amp[1], rel=1e-12)
+
+
+def test_sigma_and_cascade_kernels_agree_at_random_states() -> None:
+    g = CascadeGains(150.0, 2500.0, 8000.0)
+    cas, sig = laws.cascade_law(P, g), laws.sigma_law(P, sigma_from_gains(g))
+    for x1, x2, x3, ref, mL, s in _states(20):
+        a, b = cas(x1, x2, x3, *ref, 0.0, mL, s), sig(x1, x2, x3, *ref, 0.0, mL, s)
+        assert b[0] == pytest.approx(a[0], rel=1e-9, abs=1e-14)
 
 
 @pytest.mark.parametrize(('rate', 'w', 'zeta'), [(50000.0, 287.0, 0.7), (1000.0, 31.4, 2e-4),

@@ -13,9 +13,20 @@ import math
 import numpy as np
 import pytest
 
-from eha_control.core.controller import (CascadeGains, cascade_law, discrete_poles, place_discrete,
-                                    sigma_from_gains, sigma_law, zoh_model, ControllerConfig)
+from eha_control.core import laws
+from eha_control.core.controller import ControllerConfig, LawOutput
+from eha_control.core.laws import (CascadeGains, discrete_poles, place_discrete, sigma_from_gains,
+                                   zoh_model)
 from eha_control.core.model import EHAParams, rhs, sgn
+
+
+def cascade_law(p, g, x1, x2, x3, ref, mL, s) -> LawOutput:
+    """``laws.cascade_law`` at one state with the load tau_L = mL sin(d x1)."""
+    return LawOutput(*laws.cascade_law(p, g)(x1, x2, x3, *ref, 0.0, mL, s))
+
+
+def sigma_law(p, sigma, x1, x2, x3, ref, mL, s) -> LawOutput:
+    return LawOutput(*laws.sigma_law(p, sigma)(x1, x2, x3, *ref, 0.0, mL, s))
 
 RNG = np.random.default_rng(20201484)
 
@@ -107,9 +118,11 @@ def test_sigma_form_equals_cascade(trial: int) -> None:
 def test_discrete_design_places_poles() -> None:
     cfg = ControllerConfig(design='discrete', pole_real=20.0, keep_mode=True)
     phi, gam = zoh_model(cfg.model, cfg.dt)
-    k = place_discrete(phi, gam, discrete_poles(cfg))
+    poles = discrete_poles(cfg.model, cfg.dt, cfg.pole_real, cfg.keep_mode, cfg.pole_wn,
+                           cfg.pole_zeta)
+    k = place_discrete(phi, gam, poles)
     got = np.sort_complex(np.linalg.eigvals(phi - np.outer(gam, k)))
-    want = np.sort_complex(np.array(discrete_poles(cfg)))
+    want = np.sort_complex(np.array(poles))
     np.testing.assert_allclose(got, want, atol=1e-9)
     # keep_mode leaves the open-loop hydraulic pair untouched
     ol = np.linalg.eigvals(phi)

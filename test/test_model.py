@@ -39,7 +39,7 @@ def test_etd_matches_fine_rk4_with_second_order_convergence() -> None:
         etd = ETDIntegrator(p, step)
         x = tuple(x0)
         for i in range(int(round(1e-3 / step))):
-            x = etd.step(i * step, *x, u, tau)
+            x = etd.step(*x, u, 0.0, mL)  # tau_L = mL sin(d x1)
         errs.append(np.max(np.abs((np.array(x) - ref) / np.abs(ref))))
     assert errs[0] < 2e-3  # the default step: 0.1 % over one sample
     assert 3.0 < errs[0] / errs[1] < 5.0  # second order
@@ -50,7 +50,7 @@ def test_orifice_root_is_clamped() -> None:
     """Load pressure at the supply: the root is 0, never a NaN."""
     p = EHAParams()
     etd = ETDIntegrator(p, 1e-4)
-    x = etd.step(0.0, 0.0, 0.0, 2 * p.Ps, 0.01, lambda t, x1: 0.0)
+    x = etd.step(0.0, 0.0, 2 * p.Ps, 0.01)
     assert all(math.isfinite(v) for v in x)
 
 

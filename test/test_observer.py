@@ -29,7 +29,7 @@ def test_error_dynamics_eq20(mu: int, trial: int) -> None:
     mL_hat = obs.estimate(x[0], x[1])
     ka = obs.gains.Ka
     # d mL_hat/dt = z' - Ka (x1' x2^mu + mu x1 x2^(mu-1) x2')
-    d_hat = obs.z_dot(*x, mL_hat) - ka * (xdot[0] * x[1]**mu + mu * x[0] * x[1]**(mu - 1)
+    d_hat = obs.z_dot(*x) - ka * (xdot[0] * x[1]**mu + mu * x[0] * x[1]**(mu - 1)
                                           * xdot[1])
     d_tilde = -d_hat
     rate = mu * ka * x[1]**(mu - 1) * x[0] * math.sin(p.d * x[0]) / p.m

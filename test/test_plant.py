@@ -1,4 +1,4 @@
-"""The plant's inlined substep loop equals ETDIntegrator.step; block noise equals per-sample draws."""
+"""The plant's sample equals its substeps; block noise equals per-sample draws."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from eha_control.core.backend import SCALAR
 from eha_control.core.model import EHAParams, ETDIntegrator
 from eha_sim.plant import LoadProfile, Plant, PlantConfig, SensorNoise, SensorNoiseConfig
 
@@ -23,7 +24,12 @@ def test_advance_equals_the_plain_etd_step(case: int) -> None:
         u = float(rng.uniform(-0.02, 0.02))
         got = plant.advance(u)
         for i in range(plant.substeps):
-            x = integ.step(k * plant.dt + i * plant.h, *x, u, plant.tau_l)
+            t = k * plant.dt + i * plant.h
+            if case == 1:
+                x = integ.step(*x, u, 0.0, 80.0)
+            else:  # the load at the start and the end of the step differ: a step over [t, t+h]
+                step = integ.build(SCALAR, 1, 2.0 * math.pi * 3.0)
+                x = step(*x, u, t, 0.0, 80.0)
         assert got == x  # bit for bit
 
 

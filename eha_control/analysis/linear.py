@@ -70,7 +70,7 @@ def closed_loop_jacobian(params: dict[str, dict[str, Any]], delay: int,
         ctrl.pending.extend(float(v) for v in xi[3 + delay:n0])
         if est0:
             ctrl.estimator_state = [a + float(b) for a, b in zip(est0, xi[n0:])]
-        ctrl.u_prev = 1e-12  # fix sgn(u) = +1 at the linearisation point
+        # sgn(u) = +1 at the linearisation point: a fresh controller starts with it
         u = ctrl.step(0.0, plant.x[0], plant.x[1], plant.x[2], ref)
         flight.append(u)
         plant.advance(flight.pop(0))

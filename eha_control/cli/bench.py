@@ -246,7 +246,7 @@ def measure_pure(repeats: int = 5) -> dict[str, Any]:
 def measure_pure_processes(n: int = PURE_PROCESSES) -> dict[str, Any]:
     """``measure_pure`` in ``n`` fresh interpreters, one after the other: the median of every
     figure, and each process's figures under ``pure_per_process``."""
-    root = str(Path(__file__).resolve().parents[1])  # this tree, also under PYTHONPATH A/B
+    root = str(Path(__file__).resolve().parents[2])  # this tree, also under PYTHONPATH A/B
     env = dict(os.environ)
     env['PYTHONPATH'] = os.pathsep.join([root] + [v for v in [env.get('PYTHONPATH')] if v])
     code = 'import json; from eha_control.cli.bench import measure_pure; ' \

@@ -226,6 +226,6 @@ def update_readme(path: Path) -> None:
 
 if __name__ == '__main__':  # pragma: no cover
     if sys.argv[1:] == ['--readme']:
-        update_readme(Path(__file__).resolve().parent.parent / 'README.md')
+        update_readme(Path(__file__).resolve().parents[2] / 'README.md')
     else:
         sys.stdout.write(render())

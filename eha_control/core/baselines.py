@@ -57,20 +57,15 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from eha_control.core.controller import (
-    Controller,
-    ControllerConfig,
-    RefSample,
-    discrete_poles,
-    place_discrete,
-    zoh_model,
-)
-from eha_control.core.model import EHAParams, ETDIntegrator, expm, linear_matrix, orifice_root
+from eha_control.core.backend import SCALAR
+from eha_control.core.controller import (Controller, ControllerConfig, RefSample, build_law,
+                                         exact_sign)
+from eha_control.core.laws import pole_pair
+from eha_control.core.model import EHAParams, ETDIntegrator, expm, linear_matrix
 
 __all__ = [
     'CONTROLLERS',
@@ -79,8 +74,6 @@ __all__ = [
     'PIDController',
     'PIDGains',
     'SampledController',
-    'discrete_flat_law',
-    'flat_law',
     'make_controller',
     'pid_gains',
     'pid_target_poles',
@@ -104,42 +97,14 @@ class SampledController(Protocol):
 
 
 # --------------------------------------------------------------------------- shared pieces
-def flat_law(
-    p: EHAParams,
-    sigma: tuple[float, float, float],
-    x1: float,
-    x2: float,
-    x3: float,
-    ref: RefSample,
-    tau: float,
-    tau_dot: float,
-    sign_u: float,
-) -> tuple[float, float]:
-    """``sigma_law`` with the load force ``tau`` and its rate ``tau_dot`` given directly.
-
-    Returns ``(u, bracket)``.  With tau = mL_hat sin(d x1), tau_dot = mL_hat cos(d x1) d x2
-    it is ``sigma_law`` (and, with sigma from K1..K3, ``cascade_law``); the DOB passes its
-    lumped estimate and tau_dot = 0.
-    """
-    r0, r1, r2, r3 = ref
-    m, a_, k, b = p.m, p.A, p.k, p.b
-    s1, s2, s3 = sigma
-    x2_dot = (-k * x1 - b * x2 + a_ * x3 - tau) / m
-    jerk = r3 - s1 * (x2_dot - r2) - s2 * (x2 - r1) - s3 * (x1 - r0)
-    x3_dot = (m * jerk + k * x2 + b * x2_dot + tau_dot) / a_
-    bracket = x3_dot + p.alpha * x2 + p.beta * x3
-    root = orifice_root(p, x3, sign_u)
-    u = bracket / (p.valve_gain * root) if root > 0.0 else 0.0
-    return u, bracket
-
-
 class _Predicting:
     """Delay compensation and current limit shared by the baselines (as in ``Controller``)."""
 
     def __init__(self, cfg: ControllerConfig) -> None:
         self.cfg = cfg
         self.dt = cfg.dt
-        self._predictor = ETDIntegrator(cfg.model, self.dt) if cfg.delay_comp > 0 else None
+        self._predictor = (ETDIntegrator(cfg.model, self.dt).build(SCALAR)
+                           if cfg.delay_comp > 0 else None)
         self.u_prev = 0.0
         self.pending: deque[float] = deque([0.0] * cfg.delay_comp)
         self.predicted = (0.0, 0.0, 0.0)
@@ -153,12 +118,13 @@ class _Predicting:
         """The time whose reference sample ``step`` needs for the state sampled at ``t``."""
         return t + self.cfg.delay_comp * self.dt + self.cfg.lead_s
 
-    def _predict(self, t: float, x1: float, x2: float, x3: float,
-                 tau: Callable[[float, float], float]) -> tuple[float, float, float]:
+    def _predict(self, x1: float, x2: float, x3: float, tau: float
+                 ) -> tuple[float, float, float]:
+        """The state ``delay_comp`` samples ahead with a constant load force ``tau``."""
         if self._predictor is None:
             return (x1, x2, x3)
-        for i, u in enumerate(self.pending):
-            x1, x2, x3 = self._predictor.step(t + i * self.dt, x1, x2, x3, u, tau)
+        for u in self.pending:
+            x1, x2, x3 = self._predictor(x1, x2, x3, u, 0.0, tau, 0.0)
         return (x1, x2, x3)
 
     def _finish(self, u: float) -> float:
@@ -205,77 +171,33 @@ class DisturbanceObserver:
 
 
 class DOBController(_Predicting):
-    """Near-IO-linearising cascade (11) with the load replaced by a Q-filter DOB estimate."""
+    """Near-IO-linearising cascade (11) with the load replaced by a Q-filter DOB estimate.
+
+    The configured design's law (``Controller``'s own) with the load model tau_L = d_hat, a
+    constant over the prediction (tau_L' = 0)."""
 
     def __init__(self, cfg: ControllerConfig, bandwidth: float) -> None:
         super().__init__(cfg)
         self.dob = DisturbanceObserver(cfg.model, bandwidth, self.dt)
-        self._sigma = cfg.sigma
-        self._gain: tuple[float, float, float] | None = None
-        if cfg.design == 'discrete':
-            phi, gam = zoh_model(cfg.model, self.dt)
-            self._gain = tuple(float(v) for v in place_discrete(phi, gam, discrete_poles(cfg)))
+        law = build_law(cfg)
+        self._law = exact_sign(law) if cfg.sign_mode == 'numerator' else law
         self.reset()
 
     def reset(self) -> None:
+        """Back to the start: no estimate, no commands in flight."""
         self.dob.reset()
         self._reset_common()
         self.d_hat = 0.0
         self.mL_hat = math.nan
 
     def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float:
-        cfg = self.cfg
+        """The current for the sample measured at ``t``."""
         d_hat = self.d_hat = self.dob.update(y1, y2, y3)
-
-        def tau(_t: float, _q1: float) -> float:
-            return d_hat
-
-        x1, x2, x3 = self._predict(t, y1, y2, y3, tau)
-        self.predicted = (x1, x2, x3)
-        if cfg.sign_mode == 'numerator':
-            u, bracket = self._law(x1, x2, x3, ref, d_hat, 1.0)
-            if bracket < 0.0:
-                u, _ = self._law(x1, x2, x3, ref, d_hat, -1.0)
-        else:
-            u, _ = self._law(x1, x2, x3, ref, d_hat, -1.0 if self.u_prev < 0.0 else 1.0)
+        x1, x2, x3 = self.predicted = self._predict(y1, y2, y3, d_hat)
+        r0, r1, r2, r3 = ref
+        u = self._law(x1, x2, x3, r0, r1, r2, r3, d_hat, 0.0,
+                      -1.0 if self.u_prev < 0.0 else 1.0)[0]
         return self._finish(u)
-
-    def _law(self, x1: float, x2: float, x3: float, ref: RefSample, d_hat: float,
-             sign_u: float) -> tuple[float, float]:
-        p = self.cfg.model
-        if self._gain is not None:
-            return discrete_flat_law(p, self._gain, self.dt, x1, x2, x3, ref, d_hat, 0.0, sign_u)
-        return flat_law(p, self._sigma, x1, x2, x3, ref, d_hat, 0.0, sign_u)
-
-
-def discrete_flat_law(
-    p: EHAParams,
-    gain: tuple[float, float, float],
-    dt: float,
-    x1: float,
-    x2: float,
-    x3: float,
-    ref: RefSample,
-    tau_d: float,
-    tau_d_dot: float,
-    sign_u: float,
-) -> tuple[float, float]:
-    """``controller.discrete_law`` with the desired load force and its rate given directly.
-
-    Returns ``(u, bracket)``.  With tau_d = mL_hat sin(d x1d), tau_d_dot = mL_hat cos(d x1d)
-    d x1d' it is ``discrete_law``; the DOB passes its lumped estimate and 0.
-    """
-    r0, r1, r2, r3 = ref
-    m, a_, k, b = p.m, p.A, p.k, p.b
-    x3d = (m * r2 + b * r1 + k * r0 + tau_d) / a_
-    x3d_dot = (m * r3 + b * r2 + k * r1 + tau_d_dot) / a_
-    q_d = x3d_dot + p.alpha * r1 + p.beta * x3d
-    q_d_dot = p.alpha * r2 + p.beta * x3d_dot
-    bracket = q_d + 0.5 * dt * q_d_dot - (
-        gain[0] * (x1 - r0) + gain[1] * (x2 - r1) + gain[2] * (x3 - x3d))
-    root = orifice_root(p, x3, sign_u)
-    u = bracket / (p.valve_gain * root) if root > 0.0 else 0.0
-    return u, bracket
 
 
 # --------------------------------------------------------------------------- PID
@@ -306,14 +228,7 @@ def _pid_sampled(p: EHAParams, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 def pid_target_poles(p: EHAParams, bandwidth: float, zeta: float, dt: float) -> list[complex]:
     """z = e^{sT} of (s + w)^2 (s^2 + 2 zeta wh s + wh^2)."""
-    wh = p.hydraulic_frequency
-    if zeta < 1.0:
-        wd = wh * math.sqrt(1.0 - zeta * zeta)
-        pair = [complex(-zeta * wh, wd), complex(-zeta * wh, -wd)]
-    else:
-        r = wh * math.sqrt(zeta * zeta - 1.0)
-        pair = [complex(-zeta * wh + r, 0.0), complex(-zeta * wh - r, 0.0)]
-    s = [complex(-bandwidth, 0.0)] * 2 + pair
+    s = [complex(-bandwidth, 0.0)] * 2 + pole_pair(p.hydraulic_frequency, zeta)
     return [complex(np.exp(si * dt)) for si in s]
 
 
@@ -353,12 +268,7 @@ class PIDController(_Predicting):
 
     def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float:
         cfg, p, g = self.cfg, self.cfg.model, self.gains
-
-        def tau(_t: float, _q1: float) -> float:
-            return 0.0
-
-        x1, x2, x3 = self._predict(t, y1, y2, y3, tau)
-        self.predicted = (x1, x2, x3)
+        x1, x2, x3 = self.predicted = self._predict(y1, y2, y3, 0.0)
         r0, r1, r2, _ = ref
         x3ff = (p.m * r2 + p.b * r1 + p.k * r0) / p.A
         e1, e2, e3 = x1 - r0, x2 - r1, x3 - x3ff

@@ -1,4 +1,4 @@
-"""On-line estimate of the valve-flow gain theta (issue 7, part 3) — pure Python, no ROS.
+"""On-line estimate of the valve-flow gain theta — pure Python, no ROS.
 
 The law of eq. (11) divides the wanted flow q by the *model's* gamma kv sqrt(Ps - sgn(u) x3).
 If the real valve gain or supply pressure differ, the plant receives theta q instead of q:
@@ -54,10 +54,13 @@ eq. (18) (mechanical equation only) do not see each other's errors.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
+from eha_control.core.backend import SCALAR, Backend, kernel, sel, sqrt
 from eha_control.core.model import EHAParams
 
-__all__ = ['FlowGainEstimator', 'STATE_EPS', 'THETA_MAX', 'THETA_MIN']
+__all__ = ['FlowGainEstimator', 'STATE_EPS', 'THETA_MAX', 'THETA_MIN', 'flow_gain_update']
 
 THETA_MIN, THETA_MAX = 0.25, 4.0
 #: excitation floor (Phi0 / scale)^2 of the leakage: Phi0 = 1 % of (largest flow) / lambda
@@ -77,94 +80,113 @@ EXC_SQ = 1.6e-3
 STATE_EPS = (1e-6, 1e-4, 1.0, 1.0, 1e-6, 1e-6, 1e-6, 1e-5, 1.0, 1e-7)
 
 
+@kernel
+def flow_gain_update(model: EHAParams, dt: float, scale: float, decay: float, lam: float,
+                     sigma: float) -> Callable[..., Any]:
+    """``update(state, u, y2, y3) -> state``: one sample of the regression of the module doc.
+
+    ``state`` = (theta_hat, c, Y, Phi, P11, P12, P22, x2 and x3 of the previous sample);
+    ``u`` is the command that acted over the interval just ended."""
+    alpha, beta, ps, vg = model.alpha, model.beta, model.Ps, model.valve_gain
+
+    def update(state: tuple[Any, ...], u: Any, y2: Any, y3: Any) -> tuple[Any, ...]:
+        theta, c, Y, Phi, p11, p12, p22, x2p, x3p = state
+        x3a = 0.5 * (x3p + y3)
+        lhs = (y3 - x3p) + dt * (beta * x3a + alpha * 0.5 * (x2p + y2))
+        arg = ps - sel(u >= 0.0, x3a, -x3a)
+        q = sel(arg > 0.0, dt * vg * sqrt(arg) * u, 0.0)
+        Y = decay * Y + lhs
+        phi_prev = Phi
+        Phi = decay * phi_prev + q
+        f1 = Phi / scale
+        f2 = (Phi - phi_prev) / scale * G_SCALE
+        y = Y / scale
+        ex = f1 * f1 + f2 * f2
+        wd = sqrt(ex / (ex + EXC_SQ))  # excitation weighting of the regression
+        f1, f2, y = f1 * wd, f2 * wd, y * wd
+        a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
+        den = 1.0 + f1 * a1 + f2 * a2
+        k1, k2 = a1 / den, a2 / den
+        e = y - theta * f1 - c * f2
+        w_rest = PHI0_SQ / (ex + PHI0_SQ)  # 1 standing still, ~0 while moving
+        th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
+        cc = c + k2 * e - sigma * c * w_rest
+        # covariance update; forgetting in proportion to excitation, decay at rest
+        g = (1.0 + lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
+        P11 = (p11 - k1 * a1) * g
+        P11 = sel(P11 < P_MAX, P11, P_MAX)  # min(P_MAX, .), NaN -> P_MAX alike
+        P12 = (p12 - k1 * a2) * g
+        P22 = (p22 - k2 * a2) * g
+        P22 = sel(P22 < P_MAX, P22, P_MAX)
+        lim = 0.99 * sqrt(P11 * P22)
+        P12 = sel(P12 > lim, lim, sel(P12 < -lim, -lim, P12))
+        theta = sel(th < THETA_MIN, THETA_MIN, sel(th > THETA_MAX, THETA_MAX, th))
+        c = sel(cc > C_MAX, C_MAX, sel(cc < -C_MAX, -C_MAX, cc))
+        return theta, c, Y, Phi, P11, P12, P22, y2, y3
+
+    return update
+
+
 class FlowGainEstimator:
-    """theta_hat from the filtered pressure-equation regression (see the module docstring)."""
+    """theta_hat from the filtered pressure-equation regression (see the module docstring).
+
+    Floats, or arrays of runs with ``backend=VECTOR`` (``n`` runs)."""
 
     def __init__(self, model: EHAParams, dt: float, rate: float, filt: float, leak: float,
-                 i_max: float) -> None:
+                 i_max: float, backend: Backend = SCALAR, n: int | None = None) -> None:
         if not (rate > 0.0 and filt > 0.0 and leak >= 0.0 and dt > 0.0):
             msg = f'flow_adapt needs rate > 0, filter > 0, leak >= 0; got {rate}, {filt}, {leak}'
             raise ValueError(msg)
         self.p = model
         self.dt = dt
-        self._alpha, self._beta, self._ps = model.alpha, model.beta, model.Ps
-        self._valve_gain = model.valve_gain
         self.lam = min(1.0, rate * dt)  #: forgetting 1 - lambda_f per sample (when excited)
         self.sigma = min(1.0, leak * dt)
         self.decay = math.exp(-filt * dt)
         #: regressor scale: Phi / scale is ~1 at the largest flow
         self.scale = model.valve_gain * math.sqrt(model.Ps) * i_max / filt
+        self._update = flow_gain_update.build(backend, model, dt, self.scale, self.decay,
+                                              self.lam, self.sigma)
+        self._n = n
+        self._backend = backend
         self.reset()
 
+
     def reset(self) -> None:
-        self.theta = 1.0
-        self.c = 0.0
-        self.Y = 0.0
-        self.Phi = 0.0
-        self.P11, self.P12, self.P22 = P_MAX, 0.0, P_MAX
-        self.x2p = 0.0
-        self.x3p = 0.0
-        self.u_hold = 0.0
+        """theta_hat = 1, empty filters, covariance at its cap; the next sample only primes."""
+        def f(value: float) -> Any:
+            return self._backend.full(self._n, value)
+
+        self._state: tuple[Any, ...] = (f(1.0), f(0.0), f(0.0), f(0.0), f(P_MAX), f(0.0),
+                                        f(P_MAX), f(0.0), f(0.0))
+        self.u_hold: Any = f(0.0)
         self._primed = False
 
     @property
-    def state(self) -> tuple[float, ...]:
+    def state(self) -> tuple[Any, ...]:
         """(theta_hat, c, Y, Phi, P11, P12, P22, x2 and x3 of the previous sample, command
         over the interval)."""
-        return (self.theta, self.c, self.Y, self.Phi, self.P11, self.P12, self.P22,
-                self.x2p, self.x3p, self.u_hold)
+        return (*self._state, self.u_hold)
+
+    @property
+    def theta(self) -> Any:
+        """The current estimate theta_hat."""
+        return self._state[0]
 
     def set_state(self, values: tuple[float, ...] | list[float]) -> None:
-        (self.theta, self.c, self.Y, self.Phi, self.P11, self.P12, self.P22,
-         self.x2p, self.x3p, self.u_hold) = (float(v) for v in values)
+        """Set the estimator's memory (``state``'s order); the next sample updates it."""
+        *head, u = (float(v) for v in values)
+        self._state, self.u_hold = tuple(head), u
         self._primed = True
 
-    def update(self, y2: float, y3: float) -> float:
+    def update(self, y2: Any, y3: Any) -> Any:
         """Take the measured x2, x3 at sample k; return theta_hat to use at k."""
         if self._primed:
-            # the estimator's state and constants in locals (a 1 kHz hot path); the
-            # arithmetic is term for term the regression of the module docstring
-            dt, alpha, beta, ps = self.dt, self._alpha, self._beta, self._ps
-            x3p, scale, decay = self.x3p, self.scale, self.decay
-            theta, c, sigma = self.theta, self.c, self.sigma
-            x3a = 0.5 * (x3p + y3)
-            lhs = (y3 - x3p) + dt * (beta * x3a + alpha * 0.5 * (self.x2p + y2))
-            u = self.u_hold
-            arg = ps - (x3a if u >= 0.0 else -x3a)
-            q = dt * self._valve_gain * math.sqrt(arg) * u if arg > 0.0 else 0.0
-            Y = self.Y = decay * self.Y + lhs
-            phi_prev = self.Phi
-            Phi = self.Phi = decay * phi_prev + q
-            f1 = Phi / scale
-            f2 = (Phi - phi_prev) / scale * G_SCALE
-            y = Y / scale
-            ex = f1 * f1 + f2 * f2
-            wd = math.sqrt(ex / (ex + EXC_SQ))
-            f1, f2, y = f1 * wd, f2 * wd, y * wd
-            p11, p12, p22 = self.P11, self.P12, self.P22
-            a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
-            den = 1.0 + f1 * a1 + f2 * a2
-            k1, k2 = a1 / den, a2 / den
-            e = y - theta * f1 - c * f2
-            w_rest = PHI0_SQ / (ex + PHI0_SQ)  # 1 standing still, ~0 while moving
-            th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
-            cc = c + k2 * e - sigma * c * w_rest
-            # covariance update; forgetting in proportion to excitation, decay at rest
-            g = (1.0 + self.lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
-            P11 = (p11 - k1 * a1) * g
-            P11 = P11 if P11 < P_MAX else P_MAX  # min(P_MAX, .), NaN -> P_MAX alike
-            P12 = (p12 - k1 * a2) * g
-            P22 = (p22 - k2 * a2) * g
-            P22 = P22 if P22 < P_MAX else P_MAX
-            lim = 0.99 * math.sqrt(P11 * P22)
-            self.P11, self.P22 = P11, P22
-            self.P12 = lim if P12 > lim else (-lim if P12 < -lim else P12)
-            self.theta = THETA_MIN if th < THETA_MIN else (THETA_MAX if th > THETA_MAX else th)
-            self.c = C_MAX if cc > C_MAX else (-C_MAX if cc < -C_MAX else cc)
-        self.x2p, self.x3p = y2, y3
-        self._primed = True
-        return self.theta
+            s = self._state = self._update(self._state, self.u_hold, y2, y3)
+        else:
+            s = self._state = (*self._state[:7], y2, y3)
+            self._primed = True
+        return s[0]
 
-    def hold(self, u: float) -> None:
+    def hold(self, u: Any) -> None:
         """Record the command that acts over the coming interval [k, k+1)."""
         self.u_hold = u

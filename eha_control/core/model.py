@@ -20,20 +20,27 @@ exactly, the two smooth nonlinear terms (valve orifice root and the load) to sec
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Callable
+from typing import Any
 
 import numpy as np
+
+from eha_control.core.backend import SCALAR, Backend, kernel, sel, sin, sqrt
 
 __all__ = [
     'EHAParams',
     'ETDIntegrator',
+    'EtdMatrices',
+    'etd_advance',
+    'etd_matrices',
     'expm',
     'linear_matrix',
     'orifice_root',
     'rhs',
     'rk4_step',
     'sgn',
+    'stack_matrices',
 ]
 
 
@@ -131,91 +138,125 @@ def expm(a: np.ndarray) -> np.ndarray:
     return result
 
 
-class ETDIntegrator:
-    """Exponential time differencing RK2 for x' = L x + N(t, x) with a fixed step ``h``.
+@dataclass(frozen=True)
+class EtdMatrices:
+    """ETDRK2 coefficients of one (params, h): e^{Lh} and columns 1, 2 of h phi1, h phi2."""
 
-    ``N`` has only two non-zero entries: ``n2 = -tau_L(t, x1) / m`` and
-    ``n3 = gamma kv sqrt(Ps - sgn(u) x3) u``.  Step (Cox & Matthews 2002, eq. 22):
+    e: tuple[tuple[float, float, float], ...]  #: e^{Lh}, 3 x 3
+    p1: tuple[tuple[float, float], ...]  #: h phi1(Lh), columns 1 and 2 (N[0] == 0), 3 x 2
+    p2: tuple[tuple[float, float], ...]  #: h phi2(Lh), columns 1 and 2, 3 x 2
+    inv_m: float
+    valve_gain: float
+    Ps: float
+    d: float
+    h: float
+
+
+def etd_matrices(p: EHAParams, h: float) -> EtdMatrices:
+    """The coefficients of ``etd_advance`` for step ``h``, from one 9 x 9 exponential."""
+    if not h > 0.0:
+        msg = f'integration step must be > 0 s, got {h!r}'
+        raise ValueError(msg)
+    big = np.zeros((9, 9))
+    big[0:3, 0:3] = linear_matrix(p) * h
+    big[0:3, 3:6] = np.eye(3) * h
+    big[3:6, 6:9] = np.eye(3) * h
+    ex = expm(big)
+    phi0 = ex[0:3, 0:3]  # e^{Lh}
+    hphi1 = ex[0:3, 3:6]  # h phi1(Lh)
+    hphi2 = ex[0:3, 6:9] / h  # h phi2(Lh)
+    return EtdMatrices(
+        e=tuple(tuple(float(v) for v in row) for row in phi0),
+        p1=tuple((float(hphi1[i, 1]), float(hphi1[i, 2])) for i in range(3)),
+        p2=tuple((float(hphi2[i, 1]), float(hphi2[i, 2])) for i in range(3)),
+        inv_m=1.0 / p.m, valve_gain=p.valve_gain, Ps=p.Ps, d=p.d, h=h)
+
+
+def stack_matrices(mats: Sequence[EtdMatrices]) -> dict[str, Any]:
+    """Per-run coefficients as arrays of shape (N,) (``etd_advance.vector``'s constants)."""
+    def col(get: Callable[[EtdMatrices], float]) -> np.ndarray:
+        return np.array([get(m) for m in mats], dtype=float)
+
+    return {
+        'e': tuple(tuple(col(lambda m, i=i, j=j: m.e[i][j]) for j in range(3)) for i in range(3)),
+        'p1': tuple(tuple(col(lambda m, i=i, j=j: m.p1[i][j]) for j in range(2))
+                    for i in range(3)),
+        'p2': tuple(tuple(col(lambda m, i=i, j=j: m.p2[i][j]) for j in range(2))
+                    for i in range(3)),
+        'inv_m': col(lambda m: m.inv_m), 'valve_gain': col(lambda m: m.valve_gain),
+        'Ps': col(lambda m: m.Ps), 'd': float(mats[0].d), 'h': float(mats[0].h),
+    }
+
+
+@kernel
+def etd_advance(e: Any, p1: Any, p2: Any, inv_m: Any, valve_gain: Any, Ps: Any, d: float,
+                h: float, substeps: int = 1, mod_w: float = 0.0) -> Callable[..., Any]:
+    """ETDRK2 (Cox & Matthews 2002, eq. 22) over ``substeps`` steps of ``h``, current held.
+
+    x' = L x + N(t, x) with N = [0, -tau_L / m, gamma kv sqrt(Ps - sgn(u) x3) u] and the load
+    tau_L = bias + a(t) sin(d x1), a(t) = amp, or amp (1 + sin(mod_w t)) when ``mod_w`` != 0
+    (load case 2).  One step:
 
         a      = e^{Lh} x + h phi1(Lh) N(t, x)
         x_next = a + h phi2(Lh) (N(t + h, a) - N(t, x))
 
-    The matrices are computed once per (params, h) from one 9x9 exponential.  The step is
-    written with plain floats: at this size that is several times faster than NumPy.
+    ``advance(x1, x2, x3, u, t0, bias, amp) -> (x1, x2, x3)``, the orifice root clamped at 0
+    where the load pressure reaches the supply.  The plant (its own parameters, the true
+    load), the controller's prediction (the model, mL_hat) and the batch (arrays of runs) all
+    step through this one kernel.
+    """
+    (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = e
+    (p00, p01), (p10, p11), (p20, p21) = p1
+    (q00, q01), (q10, q11), (q20, q21) = p2
+    g, ps = valve_gain, Ps
+    modulated = mod_w != 0.0
+    steps = range(substeps)
+
+    def advance(x1: Any, x2: Any, x3: Any, u: Any, t0: float, bias: Any, amp: Any
+                ) -> tuple[Any, Any, Any]:
+        s = sel(u < 0.0, -1.0, 1.0)
+        a0 = a1 = amp
+        for i in steps:
+            if modulated:
+                t = t0 + i * h
+                a0 = amp * (1.0 + sin(mod_w * t))
+                a1 = amp * (1.0 + sin(mod_w * (t + h)))
+            n2 = -(bias + a0 * sin(d * x1)) * inv_m
+            arg = ps - s * x3
+            n3 = sel(arg > 0.0, g * sqrt(arg) * u, 0.0)
+            y1 = e00 * x1 + e01 * x2 + e02 * x3 + p00 * n2 + p01 * n3
+            y2 = e10 * x1 + e11 * x2 + e12 * x3 + p10 * n2 + p11 * n3
+            y3 = e20 * x1 + e21 * x2 + e22 * x3 + p20 * n2 + p21 * n3
+            d2 = -(bias + a1 * sin(d * y1)) * inv_m - n2
+            arg = ps - s * y3
+            d3 = sel(arg > 0.0, g * sqrt(arg) * u, 0.0) - n3
+            x1 = y1 + q00 * d2 + q01 * d3
+            x2 = y2 + q10 * d2 + q11 * d3
+            x3 = y3 + q20 * d2 + q21 * d3
+        return x1, x2, x3
+
+    return advance
+
+
+class ETDIntegrator:
+    """``etd_advance`` for one parameter set and step ``h`` (floats): the plant's integrator.
+
+    ``step(x1, x2, x3, u, bias=0, amp=0)``: one step of ``h`` with tau_L = bias + amp sin(d x1).
     """
 
     def __init__(self, p: EHAParams, h: float) -> None:
-        if not h > 0.0:
-            msg = f'integration step must be > 0 s, got {h!r}'
-            raise ValueError(msg)
         self.p = p
         self.h = h
-        lin = linear_matrix(p)
-        big = np.zeros((9, 9))
-        big[0:3, 0:3] = lin * h
-        big[0:3, 3:6] = np.eye(3) * h
-        big[3:6, 6:9] = np.eye(3) * h
-        e = expm(big)
-        phi0 = e[0:3, 0:3]  # e^{Lh}
-        hphi1 = e[0:3, 3:6]  # h phi1(Lh)
-        hphi2 = e[0:3, 6:9] / h  # h phi2(Lh)
-        self._e = tuple(tuple(float(v) for v in row) for row in phi0)
-        # only columns 1 and 2 of the phi matrices act on N (N[0] == 0)
-        self._p1 = tuple((float(hphi1[i, 1]), float(hphi1[i, 2])) for i in range(3))
-        self._p2 = tuple((float(hphi2[i, 1]), float(hphi2[i, 2])) for i in range(3))
-        self._inv_m = 1.0 / p.m
-        self._g = p.valve_gain
-        self._ps = p.Ps
-        #: the same coefficients flat, for ``step_sine_load`` (one unpack, no nested indexing)
-        self._flat = (*self._e[0], *self._e[1], *self._e[2], *self._p1[0], *self._p1[1],
-                      *self._p1[2], *self._p2[0], *self._p2[1], *self._p2[2],
-                      self._inv_m, self._g, self._ps)
+        self.matrices = etd_matrices(p, h)
+        self._step = self.build(SCALAR)
 
-    def _n3(self, x3: float, u: float, s: float) -> float:
-        arg = self._ps - s * x3
-        return self._g * math.sqrt(arg) * u if arg > 0.0 else 0.0
+    def build(self, backend: Backend, substeps: int = 1, mod_w: float = 0.0) -> Any:
+        """``etd_advance`` over these matrices for ``backend``."""
+        m = self.matrices
+        return etd_advance.build(backend, m.e, m.p1, m.p2, m.inv_m, m.valve_gain, m.Ps, m.d,
+                                 m.h, substeps, mod_w)
 
-    def step(
-        self,
-        t: float,
-        x1: float,
-        x2: float,
-        x3: float,
-        u: float,
-        tau_l: Callable[[float, float], float],
-    ) -> tuple[float, float, float]:
-        """Advance one step ``h`` with a constant current ``u`` and load ``tau_l(t, x1)``."""
-        e, p1, p2 = self._e, self._p1, self._p2
-        s = -1.0 if u < 0.0 else 1.0
-        n2 = -tau_l(t, x1) * self._inv_m
-        n3 = self._n3(x3, u, s)
-        a1 = e[0][0] * x1 + e[0][1] * x2 + e[0][2] * x3 + p1[0][0] * n2 + p1[0][1] * n3
-        a2 = e[1][0] * x1 + e[1][1] * x2 + e[1][2] * x3 + p1[1][0] * n2 + p1[1][1] * n3
-        a3 = e[2][0] * x1 + e[2][1] * x2 + e[2][2] * x3 + p1[2][0] * n2 + p1[2][1] * n3
-        d2 = -tau_l(t + self.h, a1) * self._inv_m - n2
-        d3 = self._n3(a3, u, s) - n3
-        return (
-            a1 + p2[0][0] * d2 + p2[0][1] * d3,
-            a2 + p2[1][0] * d2 + p2[1][1] * d3,
-            a3 + p2[2][0] * d2 + p2[2][1] * d3,
-        )
-
-    def step_sine_load(self, x1: float, x2: float, x3: float, u: float, mL: float, d: float
-                       ) -> tuple[float, float, float]:
-        """``step`` with the load tau_L = mL sin(d x1) written in (the controller's predictor):
-        the same operations in the same order, so the same result to the bit, without the
-        callback and the nested look-ups."""
-        (e00, e01, e02, e10, e11, e12, e20, e21, e22, p00, p01, p10, p11, p20, p21,
-         q00, q01, q10, q11, q20, q21, inv_m, g, ps) = self._flat
-        sin = math.sin
-        s = -1.0 if u < 0.0 else 1.0
-        n2 = -(mL * sin(d * x1)) * inv_m
-        arg = ps - s * x3
-        n3 = g * math.sqrt(arg) * u if arg > 0.0 else 0.0
-        a1 = e00 * x1 + e01 * x2 + e02 * x3 + p00 * n2 + p01 * n3
-        a2 = e10 * x1 + e11 * x2 + e12 * x3 + p10 * n2 + p11 * n3
-        a3 = e20 * x1 + e21 * x2 + e22 * x3 + p20 * n2 + p21 * n3
-        d2 = -(mL * sin(d * a1)) * inv_m - n2
-        arg = ps - s * a3
-        d3 = (g * math.sqrt(arg) * u if arg > 0.0 else 0.0) - n3
-        return (a1 + q00 * d2 + q01 * d3, a2 + q10 * d2 + q11 * d3, a3 + q20 * d2 + q21 * d3)
+    def step(self, x1: float, x2: float, x3: float, u: float, bias: float = 0.0,
+             amp: float = 0.0) -> tuple[float, float, float]:
+        """One step of ``h`` from t = 0 with tau_L = bias + amp sin(d x1)."""
+        return self._step(x1, x2, x3, u, 0.0, bias, amp)

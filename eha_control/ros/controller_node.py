@@ -233,15 +233,7 @@ class ControllerNode(Node):
         old = self.ctrl
         self.values.update(changed)
         self._build()
-        new = self.ctrl
-        # the observer's integrator state carries over (private flag read defensively);
-        # anything else the law keeps (e.g. an adaptive estimate) starts afresh
-        new.observer.z = old.observer.z
-        if hasattr(old.observer, '_primed'):
-            new.observer._primed = old.observer._primed  # noqa: SLF001
-        new.u_prev, new.mL_hat = old.u_prev, old.mL_hat
-        if len(new.pending) == len(old.pending):
-            new.pending = old.pending
+        self.ctrl.carry_over(old)
         self.get_logger().info(f'parameters changed: {changed}')
 
     # -- inputs -------------------------------------------------------------------------
@@ -290,9 +282,7 @@ class ControllerNode(Node):
             now = time.monotonic_ns()
             if self.state_lost:
                 self.state_lost = False
-                ctrl = self.ctrl
-                ctrl.pending = deque([0.0] * len(ctrl.pending))  # the plant applied 0 A
-                ctrl.u_prev = 0.0
+                self.ctrl.assume_applied(0.0)  # the plant's watchdog held 0 A meanwhile
                 self.get_logger().info(
                     f'joint_states resumed after {(now - (self._rx_ns or now)) * 1e-6:.1f} '
                     'ms: commanding again (command history reset to 0 A)')
@@ -369,7 +359,7 @@ class ControllerNode(Node):
         mL_hat = self.ctrl.mL_hat
         self.pub_state.publish(self._sig_w.pack(
             stamp, (y1 - x1d, x1d, mL_hat, mL_hat * math.sin(self.d * y1),
-                    self.ctrl.out.x3_star, u)))
+                    self.ctrl.x3_star, u)))
 
 
 def main(args: list[str] | None = None) -> int:
