@@ -4,6 +4,12 @@ Each parameter of the ``eha_sim``, ``eha_controller`` and ``eha_reference`` sect
 ``Spec`` here (type, default, allowed range, description, unit); the ROS nodes turn the same
 specs into ``ParameterDescriptor``s (``eha_control.ros.parameters``) and guard live changes
 with the same ``check``.  Pure Python: no rclpy import.
+
+The defaults are the shipped design, the stable 1 kHz loop of ``config/eha.yaml`` (discrete
+pole placement, one sample of delay compensated, valve-flow gain estimate on): a node started
+without a params file, or with a file that leaves a value out, runs that design.  Every value
+``config/eha.yaml`` writes equals its default here (test_params_defaults.py keeps the two
+together); the paper's gains live only in ``config/paper.yaml``, which states every value.
 """
 
 from __future__ import annotations
@@ -118,16 +124,18 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     'eha_controller': {
         **_SHARED,
         **_model_specs('controller model:'),
-        'design': Spec(str, 'cascade', "'cascade': gains K1, K2, K3 (paper); 'poles': "
+        'design': Spec(str, 'discrete', "'cascade': gains K1, K2, K3 (paper); 'poles': "
                        '(s + pole_real)(s^2 + 2 pole_zeta pole_wn s + pole_wn^2) in the continuous law; '
                        "'discrete': the same poles (z = e^{sT}) on the exact ZOH model", '',
                        choices=('cascade', 'poles', 'discrete')),
         'K1': _pos(200.0, 'position gain K1 (cascade design)', '1/s'),
         'K2': _pos(3000.0, 'velocity gain K2 (cascade design)', '1/s'),
         'K3': _pos(10000.0, 'pressure gain K3 (cascade design)', '1/s'),
-        'pole_real': _pos(50.0, 'real closed-loop pole (poles design)', 'rad/s'),
-        'pole_wn': _pos(100.0, 'natural frequency of the pole pair (poles design)', 'rad/s'),
-        'pole_zeta': _pos(0.7, 'damping of the pole pair (poles design)'),
+        'pole_real': _pos(20.0, 'real closed-loop pole (poles and discrete designs)', 'rad/s'),
+        'pole_wn': _pos(5740.0, 'natural frequency of the pole pair (poles design; discrete '
+                        'with keep_mode false)', 'rad/s'),
+        'pole_zeta': _pos(0.0002, 'damping of the pole pair (poles design; discrete with '
+                          'keep_mode false)'),
         'keep_mode': Spec(bool, True, "discrete design: keep the hydraulic mode's open-loop "
                           'poles (pole_wn, pole_zeta unused); false: place them too'),
         'observer': Spec(bool, True, 'estimate mL with the load-torque observer eq. (18)'),
@@ -137,12 +145,12 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'sign_mode': Spec(str, 'previous', "sgn(u) in eq. (11): 'previous' sample (Remark 2) "
                           "or 'numerator' (exact: the sign of the bracket)", '',
                           choices=('previous', 'numerator')),
-        'delay_comp': Spec(int, 0, 'samples of transport delay compensated by prediction',
+        'delay_comp': Spec(int, 1, 'samples of transport delay compensated by prediction',
                            '', 0, 10),
         'lead_s': _nonneg(0.0, 'extra reference lead beyond the compensated delay', 's', 0.1),
         'i_max': _pos(0.05, 'controller current limit', 'A'),
         # --- valve-flow gain estimate (eha_control.core.flow_adapt, issue 7 part 3) ---
-        'flow_adapt': Spec(bool, False, 'estimate the valve-flow gain theta (plant gamma kv '
+        'flow_adapt': Spec(bool, True, 'estimate the valve-flow gain theta (plant gamma kv '
                            "sqrt(Ps - sgn(u) x3) over the model's) on line from the filtered "
                            'pressure-equation regression; divide the current by it'),
         'flow_adapt_rate': _pos(1.0, 'flow_adapt: forgetting rate of the recursive least '
