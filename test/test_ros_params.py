@@ -97,3 +97,27 @@ def test_bringup_rejects_a_bad_set_before_starting_anything(domain):
     assert r.returncode == 2, r.stderr
     assert 'eha_controller.K1' in r.stderr and '(0, inf]' in r.stderr
     assert time.monotonic() - t0 < 30
+
+
+def test_a_section_for_no_node_of_the_package_is_a_start_up_warning(tmp_path, domain):
+    """ROS applies the sections that match a node and ignores the rest: a misspelt section
+    would run the defaults unseen, so the nodes say so (and run: a robot's params file may
+    hold other packages' nodes too; the `eha` commands refuse such a file)."""
+    text = PAPER.read_text().replace('\neha_reference:', '\neha_refrence:')
+    pf = tmp_path / 'typo.yaml'
+    pf.write_text(text + 'robot_state_publisher:\n  ros__parameters:\n'
+                  '    publish_frequency: 50.0\n')
+    p = NodeProcess('eha_reference', ['--ros-args', '--params-file', str(pf)], domain, tmp_path)
+    try:
+        end = time.monotonic() + 30.0
+        while time.monotonic() < end and 'robot_state_publisher is no node' not in p.output():
+            assert p.proc.poll() is None, p.output()
+            time.sleep(0.1)
+        out = p.output()
+        assert (f'{pf}: eha_refrence is no node of eha_joint; did you mean eha_reference? '
+                '(ROS ignores that section)') in out, out
+        assert f'{pf}: robot_state_publisher is no node of eha_joint' in out, out
+        assert 'WARN' in out, out
+        assert p.proc.poll() is None, out  # a warning: the node runs on
+    finally:
+        p.stop()

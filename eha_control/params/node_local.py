@@ -104,4 +104,6 @@ NODE_LOCAL: dict[str, dict[str, Extra]] = {
     'eha_sim': {e.name: e for e in PLANT_EXTRAS},
     'eha_controller': {e.name: e for e in CONTROLLER_EXTRAS},
     'eha_reference': {e.name: e for e in REFERENCE_EXTRAS},
+    # the driver is a plant node: eha_sim's schema, the plant's and its own node-local ones
+    'eha_driver': {e.name: e for e in PLANT_EXTRAS + DRIVER_EXTRAS},
 }

@@ -14,6 +14,7 @@ together); the paper's gains live only in ``config/paper.yaml``, which states ev
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -21,10 +22,19 @@ from typing import Any
 from eha_control.core.model import EHAParams
 from eha_control.params.node_local import NODE_LOCAL
 
-__all__ = ['INF', 'NODES', 'ParamError', 'ROS_STANDARD', 'SCHEMA', 'Spec', 'check', 'defaults',
-           'node_local_spec']
+__all__ = ['INF', 'NODES', 'NODE_CUTOFF', 'PACKAGE_NODES', 'ParamError', 'ROS_STANDARD', 'SCHEMA',
+           'SECTION_OF', 'Spec', 'check', 'closest', 'defaults', 'node_local_spec']
 
+#: the nodes whose parameters are in the shared schema (``SCHEMA``)
 NODES = ('eha_sim', 'eha_controller', 'eha_reference')
+#: every node of this package that reads a section of a params file (``eha_composed`` holds
+#: eha_reference, eha_controller and eha_sim under their own names; ``eha run --plant
+#: emulator`` renames the driver eha_sim)
+PACKAGE_NODES = ('eha_sim', 'eha_controller', 'eha_reference', 'eha_driver', 'eha_recorder')
+#: a node whose section is checked against another node's schema: the driver is a plant node
+SECTION_OF = {'eha_driver': 'eha_sim'}
+#: how alike (difflib ratio) a name must be to a node's to be called a typo of it
+NODE_CUTOFF = 0.75
 INF = math.inf
 #: parameters every rclpy node has (a params file may set them)
 ROS_STANDARD = ('use_sim_time', 'start_type_description_service')
@@ -200,14 +210,32 @@ def node_local_spec(node: str, name: str) -> Spec | None:
                 read_only=e.read_only)
 
 
+def closest(name: Any, names: Any, cutoff: float = 0.6) -> str | None:
+    """The entry of ``names`` closest to ``name`` (difflib), or None if none is close.
+
+    Node names share their ``eha_`` prefix: compare them with ``cutoff=NODE_CUTOFF``, so
+    that ``controller_manager`` is not taken for a typo of ``eha_controller``."""
+    hits = difflib.get_close_matches(str(name), [str(n) for n in names], n=1, cutoff=cutoff)
+    return hits[0] if hits else None
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)``, cut to one short line (an error message is one line)."""
+    text = repr(value)
+    return text if len(text) <= limit and '\n' not in text else text[:limit - 3] + '...'
+
+
 def check(node: str, name: str, value: Any, source: str = '<value>', *,
           node_local: bool = False) -> Any:
     """Return ``value`` if valid for ``node.name``, else raise ``ParamError`` saying why.
 
-    ``node_local``: also accept the node's own parameters (``eha_control.params.node_local``)."""
-    specs = SCHEMA.get(node)
+    ``node_local``: also accept the node's own parameters (``eha_control.params.node_local``).
+    ``node`` may be ``eha_driver``: its section is checked against ``eha_sim``'s schema."""
+    specs = SCHEMA.get(SECTION_OF.get(node, node))
     if specs is None:
-        msg = f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
+        near = closest(node, NODES, NODE_CUTOFF)
+        msg = (f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
+               + (f' (did you mean {near}?)' if near else ''))
         raise ParamError(msg)
     spec = specs.get(name)
     if spec is None and node_local:
@@ -217,16 +245,18 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
         known = set(specs)
         if node_local:
             known |= set(NODE_LOCAL.get(node, {}))
-        msg = (f'{source}: unknown parameter {node}.{name}; known for {node}: '
-               f'{", ".join(sorted(known))}' + (
+        near = None if local else closest(name, known)
+        msg = (f'{source}: unknown parameter {node}.{name}'
+               + (f' (did you mean {near}?)' if near else '')
+               + f'; known for {node}: {", ".join(sorted(known))}' + (
                    f' ({name} is a parameter of the {node} node only: `eha run --set` '
                    'and the params file reach it)' if local else ''))
         raise ParamError(msg)
-    where = f'{source}: {node}.{name} = {value!r}'
+    where = f'{source}: {node}.{name} = {_short(value)}'
     if spec.type is float:
         if isinstance(value, bool) or not isinstance(value, float):
             hint = f' (write {value}.0)' if isinstance(value, int) and not isinstance(
-                value, bool) else ''
+                value, bool) and abs(value) < 10**15 else ''
             msg = f'{where} has the wrong type: expected {spec.range_text()}{hint}'
             raise ParamError(msg)
     elif spec.type is int:
@@ -243,8 +273,8 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
         msg = f'{where} is not allowed: expected {spec.range_text()}'
         raise ParamError(msg)
     if spec.type in (int, float):
-        bad = not math.isfinite(value) or value > spec.hi or value < spec.lo or (
-            spec.lo_open and value <= spec.lo)
+        bad = ((spec.type is float and not math.isfinite(value)) or value > spec.hi
+               or value < spec.lo or (spec.lo_open and value <= spec.lo))
         if spec.odd and value % 2 != 1:
             bad = True
         if bad:

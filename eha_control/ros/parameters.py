@@ -99,15 +99,33 @@ def _source(name: str, files: list[str], cli: dict[str, str]) -> str:
 
 def declare_schema(node: Any, section: str, args: Sequence[str] | None,
                    extras: Sequence[Extra] = ()) -> dict[str, Any]:
-    """Validate overrides, declare every ``SCHEMA[section]`` parameter; return the values."""
+    """Validate overrides, declare every ``SCHEMA[section]`` parameter; return the values.
+
+    Each ``--params-file`` is checked whole with ``params.load_params`` (every section: the
+    file is one configuration), so a bad value for another node stops this one too.  A
+    section for no node of this package (``params.PACKAGE_NODES``: eha_sim, eha_controller,
+    eha_reference, eha_driver, eha_recorder; eha_composed's nodes have these names, and the
+    driver may run as eha_sim) is logged as a warning at start-up, naming the closest node:
+    ROS applies only the sections that match a node and ignores the rest, so a typo such as
+    ``eha_controler:`` would otherwise run the defaults unseen.  It is a warning, not an
+    error, because a robot's params file may configure other packages' nodes too (the
+    ``eha`` commands refuse it).  Section keys follow rcl: ``/**`` and other wildcards are
+    shared (their values apply to every node of this package that declares them), and a
+    namespace (``/ns/eha_sim``, or nested ``ns: {eha_sim: ...}``) is not matched, so the
+    file's ``/ns/eha_sim`` is checked as eha_sim's section whatever namespace this node is
+    in (rcl itself applies it only to a node in ``/ns``).
+    """
     specs = P.SCHEMA[section]
     files, cli = param_sources(args)
     # 1. the files themselves (every section: the file is one configuration)
     for f in files:
+        foreign: list[str] = []
         try:
-            P.load_params(f)
+            P.load_params(f, foreign=foreign)
         except P.ParamError as exc:
             raise ConfigError(str(exc)) from None
+        for problem in foreign:
+            node.get_logger().warning(f'{problem} (ROS ignores that section)')
     # 2. what this node actually received (file values for it and -p), by our rules
     overrides = getattr(node, '_parameter_overrides', {})
     extra_names = {e.name for e in extras}
