@@ -116,8 +116,8 @@ def test_garbage_is_an_error_not_a_crash(tmp_path: Path):
     d = tmp_path / 'g'
     d.mkdir()
     (d / 'g.mcap').write_bytes(b'not an mcap file at all')
-    assert bag_main(['repair', str(d)]) == 1
-    assert bag_main(['repair', str(tmp_path / 'missing')]) == 1
+    assert bag_main(['repair', str(d)]) == 2
+    assert bag_main(['repair', str(tmp_path / 'missing')]) == 2
     empty = tmp_path / 'e'
     empty.mkdir()
     (empty / 'e.mcap').write_bytes(b'')

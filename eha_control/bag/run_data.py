@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from eha_control.bag.errors import BagError
 from eha_control.params import ParamError, load_params, parse_override
 
 __all__ = ['RunData', 'load_run']
@@ -97,10 +98,18 @@ def _params_file(custom: dict[str, str], params_file: str | None
     if text:
         with tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False) as f:
             f.write(text)
+        stored = f"bag custom_data ({custom.get('eha.params_file', '')})"
+        foreign: list[str] = []  # the run's nodes ran with them (warned): not the report's job
         try:
-            return load_params(f.name), f"bag custom_data ({custom.get('eha.params_file', '')})"
+            values = load_params(f.name, foreign=foreign)
+        except ParamError as exc:  # name the bag's copy, not the temporary file
+            msg = str(exc).replace(f.name, f'the params file stored in the bag, {stored}')
+            raise ParamError(msg) from None
         finally:
             Path(f.name).unlink(missing_ok=True)
+        if foreign:
+            stored += f'; {len(foreign)} section(s) for no node of eha_joint ignored'
+        return values, stored
     return load_params(None), 'package defaults (the bag stores no params)'
 
 
@@ -135,6 +144,13 @@ def load_run(path: str | Path, *, params_file: str | None = None,
     types = {k: v[0] for k, v in listing.items()}
     counts = {k: v[1] for k, v in sorted(listing.items())}
     topic_of = match_topics(list(types), ns)
+    if types and not topic_of:
+        shown = sorted(types)
+        more = f' and {len(shown) - 5} more' if len(shown) > 5 else ''
+        under = f' under namespace {ns}' if ns is not None else ''
+        msg = (f'not a bag of the eha_joint contract: {path} holds none of its topics{under} '
+               f'(it holds {", ".join(shown[:5])}{more})')
+        raise BagError(msg)
     # decode only what the report needs (the reference preview only as a fallback for x1d)
     needed = [C.JOINT_STATES, C.VALVE_COMMAND, C.CONTROLLER_STATE, C.GROUND_TRUTH]
     if C.CONTROLLER_STATE.name not in topic_of:

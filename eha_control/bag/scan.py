@@ -61,6 +61,7 @@ class McapScan:
     size: int = 0  #: file size
     complete: bool = False  #: DataEnd / Footer reached (the file was closed)
     error: str | None = None  #: why the pass stopped early
+    not_mcap: bool = False  #: the file does not start as an MCAP file does (not a bag)
 
 
 def _str(buf: memoryview, pos: int) -> tuple[str, int]:
@@ -121,7 +122,10 @@ def scan_mcap(path: str | Path, on_message: Any = None,
     with path.open('rb') as f:
         size = path.stat().st_size
         if size < len(MAGIC):
-            out = McapScan(size=size, error=f'{path}: not an MCAP file (too short)')
+            head = f.read()
+            # a prefix of the magic (or nothing) is an MCAP file cut short: a damaged bag
+            out = McapScan(size=size, error=f'{path}: not an MCAP file (too short)',
+                           not_mcap=not MAGIC.startswith(head))
             return out
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
             buf = memoryview(mm)
@@ -136,6 +140,7 @@ def _scan(path: Path, buf: memoryview, size: int, on_message: Any,
     out = McapScan(size=size)
     if bytes(buf[:8]) != MAGIC:
         out.error = f'{path}: not an MCAP file (bad magic)'
+        out.not_mcap = True
         return out
     out.valid_end = pos = 8
     wanted: set[int] = set()
@@ -216,9 +221,9 @@ def find_mcap(path: str | Path) -> Path:
                     return f
         except Exception:  # noqa: BLE001 - a broken metadata.yaml: fall back to globbing
             pass
-    files = sorted(path.glob('*.mcap'))
+    files = sorted(f for f in path.glob('*.mcap') if f.is_file())
     if not files:
-        msg = f'{path}: no .mcap file in the bag folder'
+        msg = f'not a bag: {path}: no .mcap file in the bag folder'
         raise BagError(msg)
     return files[0]
 
@@ -254,6 +259,9 @@ def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
         per[cid] = per.get(cid, 0) + 1
 
     scan = scan_mcap(find_mcap(path), count)
+    if scan.not_mcap:
+        msg = f'not a bag: {scan.error}'
+        raise BagError(msg)
     return {topic: (scan.schemas.get(sid, ('',))[0], per.get(cid, 0))
             for cid, (sid, topic, _, _) in scan.channels.items()}
 
@@ -281,6 +289,9 @@ def open_messages(path: str | Path,
     mcap = find_mcap(path)
     got: list[tuple[int, int, bytes]] = []
     scan = scan_mcap(mcap, lambda c, t, d: got.append((c, t, d)), want)
+    if scan.not_mcap:
+        msg = f'not a bag: {scan.error}'
+        raise BagError(msg)
     info: dict[str, Any] = {'reader': 'mcap scan', 'intact': False,
                             'warning': scan.error or 'metadata.yaml missing',
                             'bytes_after_last_complete_record': scan.size - scan.valid_end}

@@ -47,9 +47,9 @@ def main(argv: list[str] | None = None) -> int:
             for topic, c in sorted(info.topics.items()):
                 print(f"  {topic:<28} {c['type']:<36} {c['count']}")
         return 0
-    except BagError as err:
+    except (BagError, OSError) as err:  # unreadable input: one line, exit 2 (as eha report)
         print(f'eha bag: {err}', file=sys.stderr)
-        return 1
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
