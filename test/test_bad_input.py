@@ -217,3 +217,20 @@ def test_set_for_a_node_the_command_does_not_configure() -> None:
                     'configures; expected one of eha_sim, eha_controller, eha_reference')
     line = refuses(sim_cli.main, 'eha sim', '--set', 'eha_controler.K1=1.0')
     assert line.endswith('(did you mean eha_controller?)'), line
+
+
+@pytest.mark.parametrize(('main', 'argv', 'expect'), [
+    (sim_cli.main, ['--duration', 'nan'], '--duration must be > 0 s and finite, got nan'),
+    (sim_cli.main, ['--duration', 'inf'], '--duration must be > 0 s and finite, got inf'),
+    (check_cli.main, [str(CONFIG / 'eha.yaml'), '--spread', 'nan'],
+     '--spread must be in [0, 1), got nan'),
+    (check_cli.main, [str(CONFIG / 'eha.yaml'), '--points', '0'], '--points must be >= 1'),
+])
+def test_non_finite_options_are_usage_errors(main: Any, argv: list[str], expect: str,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """They were a ValueError / OverflowError / LinAlgError traceback (exit 1)."""
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert expect in err and 'Traceback' not in err, err

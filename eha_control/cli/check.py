@@ -25,6 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.delay < 0:
         ap.error(f'--delay must be >= 0, got {args.delay}')
+    if not 0.0 <= args.spread < 1.0:  # also nan: never a traceback
+        ap.error(f'--spread must be in [0, 1), got {args.spread}')
+    if args.points < 1:
+        ap.error(f'--points must be >= 1, got {args.points}')
     try:
         params = load_params(args.params)
         if args.rate is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -67,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--plot', metavar='PNG', default=None, help="write the paper's figure")
     ap.add_argument('--json', action='store_true', help='print one JSON object of metrics')
     args = ap.parse_args(argv)
-    if args.duration <= 0.0:
-        ap.error(f'--duration must be > 0 s, got {args.duration}')
+    if not (0.0 < args.duration < math.inf):  # also nan: never a traceback
+        ap.error(f'--duration must be > 0 s and finite, got {args.duration}')
     if args.delay is not None and args.delay < 0:
         ap.error(f'--delay must be >= 0 samples, got {args.delay}')
     try:
