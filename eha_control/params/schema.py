@@ -4,10 +4,17 @@ Each parameter of the ``eha_sim``, ``eha_controller`` and ``eha_reference`` sect
 ``Spec`` here (type, default, allowed range, description, unit); the ROS nodes turn the same
 specs into ``ParameterDescriptor``s (``eha_control.ros.parameters``) and guard live changes
 with the same ``check``.  Pure Python: no rclpy import.
+
+The defaults are the shipped design, the stable 1 kHz loop of ``config/eha.yaml`` (discrete
+pole placement, one sample of delay compensated, valve-flow gain estimate on): a node started
+without a params file, or with a file that leaves a value out, runs that design.  Every value
+``config/eha.yaml`` writes equals its default here (test_params_defaults.py keeps the two
+together); the paper's gains live only in ``config/paper.yaml``, which states every value.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -15,10 +22,19 @@ from typing import Any
 from eha_control.core.model import EHAParams
 from eha_control.params.node_local import NODE_LOCAL
 
-__all__ = ['INF', 'NODES', 'ParamError', 'ROS_STANDARD', 'SCHEMA', 'Spec', 'check', 'defaults',
-           'node_local_spec']
+__all__ = ['INF', 'NODES', 'NODE_CUTOFF', 'PACKAGE_NODES', 'ParamError', 'ROS_STANDARD', 'SCHEMA',
+           'SECTION_OF', 'Spec', 'check', 'closest', 'defaults', 'node_local_spec']
 
+#: the nodes whose parameters are in the shared schema (``SCHEMA``)
 NODES = ('eha_sim', 'eha_controller', 'eha_reference')
+#: every node of this package that reads a section of a params file (``eha_composed`` holds
+#: eha_reference, eha_controller and eha_sim under their own names; ``eha run --plant
+#: emulator`` renames the driver eha_sim)
+PACKAGE_NODES = ('eha_sim', 'eha_controller', 'eha_reference', 'eha_driver', 'eha_recorder')
+#: a node whose section is checked against another node's schema: the driver is a plant node
+SECTION_OF = {'eha_driver': 'eha_sim'}
+#: how alike (difflib ratio) a name must be to a node's to be called a typo of it
+NODE_CUTOFF = 0.75
 INF = math.inf
 #: parameters every rclpy node has (a params file may set them)
 ROS_STANDARD = ('use_sim_time', 'start_type_description_service')
@@ -118,16 +134,18 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     'eha_controller': {
         **_SHARED,
         **_model_specs('controller model:'),
-        'design': Spec(str, 'cascade', "'cascade': gains K1, K2, K3 (paper); 'poles': "
+        'design': Spec(str, 'discrete', "'cascade': gains K1, K2, K3 (paper); 'poles': "
                        '(s + pole_real)(s^2 + 2 pole_zeta pole_wn s + pole_wn^2) in the continuous law; '
                        "'discrete': the same poles (z = e^{sT}) on the exact ZOH model", '',
                        choices=('cascade', 'poles', 'discrete')),
         'K1': _pos(200.0, 'position gain K1 (cascade design)', '1/s'),
         'K2': _pos(3000.0, 'velocity gain K2 (cascade design)', '1/s'),
         'K3': _pos(10000.0, 'pressure gain K3 (cascade design)', '1/s'),
-        'pole_real': _pos(50.0, 'real closed-loop pole (poles design)', 'rad/s'),
-        'pole_wn': _pos(100.0, 'natural frequency of the pole pair (poles design)', 'rad/s'),
-        'pole_zeta': _pos(0.7, 'damping of the pole pair (poles design)'),
+        'pole_real': _pos(20.0, 'real closed-loop pole (poles and discrete designs)', 'rad/s'),
+        'pole_wn': _pos(5740.0, 'natural frequency of the pole pair (poles design; discrete '
+                        'with keep_mode false)', 'rad/s'),
+        'pole_zeta': _pos(0.0002, 'damping of the pole pair (poles design; discrete with '
+                          'keep_mode false)'),
         'keep_mode': Spec(bool, True, "discrete design: keep the hydraulic mode's open-loop "
                           'poles (pole_wn, pole_zeta unused); false: place them too'),
         'observer': Spec(bool, True, 'estimate mL with the load-torque observer eq. (18)'),
@@ -137,12 +155,12 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'sign_mode': Spec(str, 'previous', "sgn(u) in eq. (11): 'previous' sample (Remark 2) "
                           "or 'numerator' (exact: the sign of the bracket)", '',
                           choices=('previous', 'numerator')),
-        'delay_comp': Spec(int, 0, 'samples of transport delay compensated by prediction',
+        'delay_comp': Spec(int, 1, 'samples of transport delay compensated by prediction',
                            '', 0, 10),
         'lead_s': _nonneg(0.0, 'extra reference lead beyond the compensated delay', 's', 0.1),
         'i_max': _pos(0.05, 'controller current limit', 'A'),
         # --- valve-flow gain estimate (eha_control.core.flow_adapt, issue 7 part 3) ---
-        'flow_adapt': Spec(bool, False, 'estimate the valve-flow gain theta (plant gamma kv '
+        'flow_adapt': Spec(bool, True, 'estimate the valve-flow gain theta (plant gamma kv '
                            "sqrt(Ps - sgn(u) x3) over the model's) on line from the filtered "
                            'pressure-equation regression; divide the current by it'),
         'flow_adapt_rate': _pos(1.0, 'flow_adapt: forgetting rate of the recursive least '
@@ -192,14 +210,32 @@ def node_local_spec(node: str, name: str) -> Spec | None:
                 read_only=e.read_only)
 
 
+def closest(name: Any, names: Any, cutoff: float = 0.6) -> str | None:
+    """The entry of ``names`` closest to ``name`` (difflib), or None if none is close.
+
+    Node names share their ``eha_`` prefix: compare them with ``cutoff=NODE_CUTOFF``, so
+    that ``controller_manager`` is not taken for a typo of ``eha_controller``."""
+    hits = difflib.get_close_matches(str(name), [str(n) for n in names], n=1, cutoff=cutoff)
+    return hits[0] if hits else None
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)``, cut to one short line (an error message is one line)."""
+    text = repr(value)
+    return text if len(text) <= limit and '\n' not in text else text[:limit - 3] + '...'
+
+
 def check(node: str, name: str, value: Any, source: str = '<value>', *,
           node_local: bool = False) -> Any:
     """Return ``value`` if valid for ``node.name``, else raise ``ParamError`` saying why.
 
-    ``node_local``: also accept the node's own parameters (``eha_control.params.node_local``)."""
-    specs = SCHEMA.get(node)
+    ``node_local``: also accept the node's own parameters (``eha_control.params.node_local``).
+    ``node`` may be ``eha_driver``: its section is checked against ``eha_sim``'s schema."""
+    specs = SCHEMA.get(SECTION_OF.get(node, node))
     if specs is None:
-        msg = f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
+        near = closest(node, NODES, NODE_CUTOFF)
+        msg = (f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
+               + (f' (did you mean {near}?)' if near else ''))
         raise ParamError(msg)
     spec = specs.get(name)
     if spec is None and node_local:
@@ -209,16 +245,18 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
         known = set(specs)
         if node_local:
             known |= set(NODE_LOCAL.get(node, {}))
-        msg = (f'{source}: unknown parameter {node}.{name}; known for {node}: '
-               f'{", ".join(sorted(known))}' + (
+        near = None if local else closest(name, known)
+        msg = (f'{source}: unknown parameter {node}.{name}'
+               + (f' (did you mean {near}?)' if near else '')
+               + f'; known for {node}: {", ".join(sorted(known))}' + (
                    f' ({name} is a parameter of the {node} node only: `eha run --set` '
                    'and the params file reach it)' if local else ''))
         raise ParamError(msg)
-    where = f'{source}: {node}.{name} = {value!r}'
+    where = f'{source}: {node}.{name} = {_short(value)}'
     if spec.type is float:
         if isinstance(value, bool) or not isinstance(value, float):
             hint = f' (write {value}.0)' if isinstance(value, int) and not isinstance(
-                value, bool) else ''
+                value, bool) and abs(value) < 10**15 else ''
             msg = f'{where} has the wrong type: expected {spec.range_text()}{hint}'
             raise ParamError(msg)
     elif spec.type is int:
@@ -235,8 +273,8 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
         msg = f'{where} is not allowed: expected {spec.range_text()}'
         raise ParamError(msg)
     if spec.type in (int, float):
-        bad = not math.isfinite(value) or value > spec.hi or value < spec.lo or (
-            spec.lo_open and value <= spec.lo)
+        bad = ((spec.type is float and not math.isfinite(value)) or value > spec.hi
+               or value < spec.lo or (spec.lo_open and value <= spec.lo))
         if spec.odd and value % 2 != 1:
             bad = True
         if bad:
