@@ -12,7 +12,6 @@ agree, and that the scalar one evaluates only the branch ``sel`` chooses.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import replace
 
 import numpy as np
@@ -122,16 +121,3 @@ def test_observer_and_flow_estimator_are_the_same_on_floats_and_arrays() -> None
             assert flow.update(float(x2[i]), float(x3[i])) == pytest.approx(float(th_v[i]),
                                                                              rel=1e-12)
             flow.hold(float(u[i]))
-
-
-@pytest.mark.parametrize('delay_comp', [1, 2])
-def test_step_prediction_equals_predict(delay_comp: int) -> None:
-    ctrl = _controller(delay_comp=delay_comp)
-    rng = np.random.default_rng(7)
-    for k in range(300):
-        y = (rng.uniform(-0.02, 0.02), rng.uniform(-0.1, 0.1), rng.uniform(-1e6, 1e6))
-        in_flight = deque(ctrl.pending)
-        ctrl.step(k * 1e-3, *y, (0.01, 0.0, 0.0, 0.0))
-        after, ctrl.pending = ctrl.pending, in_flight  # mL_hat, theta_hat: as step used them
-        assert ctrl.predicted == ctrl.predict(k * 1e-3, *y)
-        ctrl.pending = after

@@ -66,8 +66,7 @@ def closed_loop_jacobian(params: dict[str, dict[str, Any]], delay: int,
         ctrl = Controller(cc)
         plant.x = (float(xi[0]), float(xi[1]), float(xi[2]))
         flight = [float(v) for v in xi[3:3 + delay]]
-        ctrl.pending.clear()
-        ctrl.pending.extend(float(v) for v in xi[3 + delay:n0])
+        ctrl.pending = [float(v) for v in xi[3 + delay:n0]]
         if est0:
             ctrl.estimator_state = [a + float(b) for a, b in zip(est0, xi[n0:])]
         # sgn(u) = +1 at the linearisation point: a fresh controller starts with it

@@ -13,7 +13,13 @@
 * optionally (``flow_adapt``) an on-line estimate theta_hat of the valve-flow gain (plant's
   gamma kv sqrt(Ps - sgn(u) x3) over the model's, see ``flow_adapt.py``): the current of
   (11) is divided by theta_hat and the prediction uses the flow theta_hat q_m;
-* the current limit.
+* the current limit;
+* commands as horizons (packetized predictive control, Quevedo & Nesic 2011): after the newest
+  measured sample k, ``plan`` predicts the state to k + delay_comp over the currents already
+  planned for those samples, then evaluates the law at each of ``horizon`` samples from there,
+  stepping the model with each current in turn (the estimates held).  The plan is kept by
+  sample index: it is the commands in flight of the next horizon's prediction, and the
+  command each measured interval ran with for the flow estimator.
 
 The same class runs one loop on floats (the nodes, ``eha sim``) or N loops on NumPy arrays
 (``backend=VECTOR``, ``eha robust``): every piece of arithmetic is a ``@kernel``.
@@ -21,7 +27,6 @@ The same class runs one loop on floats (the nodes, ``eha sim``) or N loops on Nu
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -139,11 +144,23 @@ def limit_current(i_max: float) -> Callable[..., Any]:
     return finish
 
 
+@kernel
+def sign_of() -> Callable[..., Any]:
+    """``sgn(u)`` with sgn(0) = +1 (Remark 2's previous-sample sign)."""
+
+    def sgn(u: Any) -> Any:
+        return sel(u < 0.0, -1.0, 1.0)
+
+    return sgn
+
+
 class Controller:
     """One sampled controller (or ``n`` of them on arrays, ``backend=VECTOR``).
 
-    Call ``step(t, y1, y2, y3, ref)`` once per sample with the measured state at time ``t``
-    and ``ref`` = the reference at ``ref_time(t)``; it returns the current to send [A].
+    Per measured sample, in order: ``observe(y1, y2, y3)``; after the newest sample of a
+    message, ``plan(refs)`` with the reference at ``ref_times()``: the currents [A] for the
+    ``len(refs)`` samples from ``first_planned()`` on.  ``step(t, y1, y2, y3, ref)`` is both
+    for one sample and a one-sample horizon.
     """
 
     def __init__(self, cfg: ControllerConfig, backend: Backend = SCALAR,
@@ -152,12 +169,14 @@ class Controller:
         self.dt = cfg.dt
         self.backend = backend
         self._observe = cfg.observer
+        self._delay = cfg.delay_comp
         self.n = n
         self.observer = LoadObserver(cfg.model, cfg.observer_gains, self.backend.full(self.n, cfg.mL_init),
                                      cfg.dt, backend)
         law = build_law(cfg, backend)
         self._law = exact_sign.build(backend, law) if cfg.sign_mode == 'numerator' else law
         self._finish = limit_current.build(backend, cfg.i_max)
+        self._sign_of = sign_of.build(backend)
         self._predict_step = (ETDIntegrator(cfg.model, self.dt).build(backend)
                               if cfg.delay_comp > 0 else None)
         self.flow = (FlowGainEstimator(cfg.model, self.dt, cfg.flow_adapt_rate,
@@ -170,10 +189,16 @@ class Controller:
     def reset(self) -> None:
         """Back to the start: no estimate, no commands in flight."""
         self.observer.reset()
-        self.u_prev: Any = self.backend.full(self.n, 0.0)
-        self._sign_u: Any = self.backend.full(self.n, 1.0)
+        zero = self._zero = self.backend.full(self.n, 0.0)
+        self.k = -1  #: index of the newest observed sample
+        #: the planned current by sample index: the newest horizon wins from its first sample
+        #: on; samples never planned read 0 A (the plant's current before the first command)
+        self.plan_memory: dict[int, Any] = {}
+        self.pressures: list[Any] = []  #: the law's desired pressure x3* of the last plan
+        self.u_prev: Any = zero  #: the newest current planned
+        self._last_sign: Any = self.backend.full(self.n, 1.0)  #: its sign
+        self._last_planned = self.cfg.delay_comp - 1  #: its sample (none yet: 0 A before)
         self.mL_hat: Any = self.backend.full(self.n, self.cfg.mL_init)
-        self.pending: deque[Any] = deque([self.backend.full(self.n, 0.0)] * self.cfg.delay_comp)
         self.predicted: tuple[Any, Any, Any] = (0.0, 0.0, 0.0)
         self.theta_hat: Any = self.backend.full(self.n, 1.0)
         self.last_law: tuple[Any, ...] = (self.backend.full(self.n, 0.0),) * 7
@@ -207,59 +232,114 @@ class Controller:
             self.theta_hat = self.flow.theta
 
     def ref_time(self, t: float) -> float:
-        """The time whose reference sample ``step`` needs for the state sampled at ``t``."""
+        """The time whose reference a one-sample horizon needs for the state sampled at ``t``."""
         return t + self.cfg.delay_comp * self.dt + self.cfg.lead_s
+
+    def first_planned(self) -> int:
+        """The first sample ``plan`` plans for: the newest observed one + delay_comp."""
+        return self.k + self.cfg.delay_comp
+
+    def ref_times(self, n: int) -> list[float]:
+        """The times [s] of the references ``plan`` needs for an ``n``-sample horizon."""
+        t0 = self.first_planned() * self.dt + self.cfg.lead_s
+        return [t0 + i * self.dt for i in range(n)]
+
+    @property
+    def pending(self) -> list[Any]:
+        """The commands in flight: planned for the samples from the next one to observe up
+        to the next horizon's first (``delay_comp`` of them)."""
+        k, get, zero = self.k + 1, self.plan_memory.get, self._zero
+        return [get(k + i, zero) for i in range(self._delay)]
+
+    @pending.setter
+    def pending(self, currents: list[Any]) -> None:
+        self._put(self.k + 1, list(currents))
+
+    def _put(self, first: int, currents: list[Any]) -> None:
+        memory = self.plan_memory
+        for i, u in enumerate(currents, first):
+            memory[i] = u
 
     def assume_applied(self, current: float = 0.0) -> None:
         """The plant applied ``current`` instead of the commands sent (e.g. its watchdog held
-        0 A while states were lost): the commands in flight and sgn(u) start from it."""
-        self.pending = deque([self.backend.full(self.n, current)] * self.cfg.delay_comp)
-        self.u_prev = self.backend.full(self.n, current)
-        self._sign_u = self.backend.full(self.n, -1.0 if current < 0.0 else 1.0)
+        0 A while states were lost): what is planned from the next sample on is replaced."""
+        full = self.backend.full(self.n, current)
+        horizon = max([i for i in self.plan_memory if i >= self.k], default=self.k)
+        self._put(self.k, [full] * (horizon - self.k + 1))
+        self.u_prev = full
+        self._last_planned = -2  # the sign comes from the plan again
 
     def carry_over(self, old: Controller) -> None:
         """Continue from ``old`` (a live parameter change): the observer's state, the load
-        estimate, the last current and, if the delay is the same, the commands in flight."""
+        estimate, the sample count and the plan."""
         self.observer.z, self.observer.primed = old.observer.z, old.observer.primed
-        self.u_prev, self._sign_u, self.mL_hat = old.u_prev, old._sign_u, old.mL_hat
-        if len(self.pending) == len(old.pending):
-            self.pending = old.pending
+        self.u_prev, self.mL_hat, self.k = old.u_prev, old.mL_hat, old.k
+        self.plan_memory = old.plan_memory
+        self._last_planned = -2  # the sign comes from the plan again
 
     def predict(self, t: float, x1: Any, x2: Any, x3: Any) -> tuple[Any, Any, Any]:
-        """State at t + delay_comp*dt under the commands already sent (controller's model)."""
+        """The state at the next horizon's first sample under the commands in flight,
+        from the newest observed state (the controller's model, the estimates held)."""
         advance = self._predict_step
         if advance is None:
             return (x1, x2, x3)
-        mL_hat, theta = self.mL_hat, self.theta_hat
-        for u in self.pending:
-            x1, x2, x3 = advance(x1, x2, x3, theta * u, 0.0, 0.0, mL_hat)
+        mL_hat, theta, get, zero, k = self.mL_hat, self.theta_hat, self.plan_memory.get, \
+            self._zero, self.k
+        for i in range(self._delay):
+            x1, x2, x3 = advance(x1, x2, x3, theta * get(k + i, zero), 0.0, 0.0, mL_hat)
         return (x1, x2, x3)
 
-    def step(self, t: float, y1: Any, y2: Any, y3: Any, ref: RefSample) -> Any:
-        """The current for the sample measured at ``t`` (see the class doc)."""
-        flow = self.flow
+    def observe(self, y1: Any, y2: Any, y3: Any) -> None:
+        """One measured sample (the next one): the load observer and the flow estimator."""
+        k = self.k = self.k + 1
         if self._observe:
             self.mL_hat = self.observer.update(y1, y2, y3)
-        if flow is not None:
+        flow = self.flow
+        if flow is not None:  # the command over [t_{k-1}, t_k)
+            flow.u_hold = self.plan_memory.get(k - 1, self._zero)
             self.theta_hat = flow.update(y2, y3)
-        x1, x2, x3 = y1, y2, y3
+        self.plan_memory.pop(k - 2, None)  # read for the last time above
+        self._y = (y1, y2, y3)
+
+    def plan(self, refs: list[RefSample]) -> list[Any]:
+        """The currents for ``len(refs)`` samples from ``first_planned()`` on, from the newest
+        observed state; ``refs[i]`` is the reference at ``ref_times(len(refs))[i]``."""
+        x1, x2, x3 = self._y
+        first = self.k + self._delay
+        memory = self.plan_memory
+        mL_hat, theta, law, finish = self.mL_hat, self.theta_hat, self._law, self._finish
         advance = self._predict_step
-        if advance is not None:  # predict(), written in
-            mL_hat, theta = self.mL_hat, self.theta_hat
-            for u in self.pending:
-                x1, x2, x3 = advance(x1, x2, x3, theta * u, 0.0, 0.0, mL_hat)
+        if advance is not None:  # predict(), written in: over the commands in flight
+            get, zero, k = memory.get, self._zero, self.k
+            for i in range(self._delay):
+                x1, x2, x3 = advance(x1, x2, x3, theta * get(k + i, zero), 0.0, 0.0, mL_hat)
         self.predicted = (x1, x2, x3)
-        r0, r1, r2, r3 = ref
-        law = self.last_law = self._law(x1, x2, x3, r0, r1, r2, r3, 0.0, self.mL_hat,
-                                        self._sign_u)
-        u, self._sign_u = self._finish(law[0], self.theta_hat)
+        # Remark 2: the sign of the current planned for the sample before (the newest one
+        # planned, when the horizons follow each other sample by sample)
+        sign = (self._last_sign if self._last_planned == first - 1
+                else self._sign_of(memory.get(first - 1, self._zero)))
+        if len(refs) == 1:  # one sample: no model step after it
+            r0, r1, r2, r3 = refs[0]
+            out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, 0.0, mL_hat, sign)
+            u, sign = finish(out[0], theta)
+            memory[first] = u
+            currents, pressures = [u], [out[5]]
+        else:
+            currents, pressures = [], []
+            for r0, r1, r2, r3 in refs:
+                out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, 0.0, mL_hat, sign)
+                u, sign = finish(out[0], theta)
+                currents.append(u)
+                pressures.append(out[5])
+                memory[first + len(currents) - 1] = u
+                if advance is not None:  # (without a model later elements see x as is)
+                    x1, x2, x3 = advance(x1, x2, x3, theta * u, 0.0, 0.0, mL_hat)
+        self.pressures = pressures
         self.u_prev = u
-        pending = self.pending
-        if pending:
-            if flow is not None:
-                flow.u_hold = pending[0]  # the command over the coming interval
-            pending.append(u)
-            pending.popleft()
-        elif flow is not None:
-            flow.u_hold = u
-        return u
+        self._last_sign, self._last_planned = sign, first + len(refs) - 1
+        return currents
+
+    def step(self, t: float, y1: Any, y2: Any, y3: Any, ref: RefSample) -> Any:
+        """``observe`` the sample measured at ``t``, then ``plan`` one sample: its current."""
+        self.observe(y1, y2, y3)
+        return self.plan([ref])[0]
