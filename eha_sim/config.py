@@ -27,4 +27,5 @@ def plant_config(values: dict[str, Any]) -> PlantConfig:
         rate_hz=values['rate_hz'],
         max_step=values['max_step'],
         i_max=values['i_max'],
+        stroke=values['stroke'],
     )

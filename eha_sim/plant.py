@@ -89,6 +89,7 @@ class PlantConfig:
     max_step: float = 1.0e-4  #: largest integration step [s]
     i_max: float = 0.05  #: valve current limit [A]
     x0: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    stroke: float = 0.05  #: end stops at +-stroke [m] (0: none)
 
 
 class Plant:
@@ -102,12 +103,15 @@ class Plant:
         load = cfg.load
         self._mod_w = 2.0 * math.pi * load.mod_freq_hz if load.case == 2 else 0.0
         self._advance = ETDIntegrator(cfg.params, self.h).build(SCALAR, self.substeps,
-                                                                 self._mod_w)
+                                                                 self._mod_w, cfg.stroke)
         self._load = load
         self._d = cfg.params.d
         self.noise = SensorNoise(cfg.noise)
         self.k = 0  #: sample index
         self.x = cfg.x0
+        self.stroke_contacts = 0  #: times the piston reached an end stop
+        self.stroke_samples = 0  #: samples that ended at an end stop
+        self._at_stop = False
 
     @property
     def t(self) -> float:
@@ -126,6 +130,14 @@ class Plant:
         """Integrate one sample period with current ``u`` [A] (limited to +-i_max)."""
         lim = self.cfg.i_max
         u = lim if u > lim else (-lim if u < -lim else u)
-        self.x = self._advance(*self.x, u, self.t, 0.0, self._load.mL)
+        x = self.x = self._advance(*self.x, u, self.t, 0.0, self._load.mL)
         self.k += 1
-        return self.x
+        stroke = self.cfg.stroke
+        if stroke > 0.0 and (x[0] >= stroke or x[0] <= -stroke):
+            if not self._at_stop:
+                self.stroke_contacts += 1
+            self._at_stop = True
+            self.stroke_samples += 1
+        else:
+            self._at_stop = False
+        return x

@@ -119,4 +119,4 @@ def test_eha_run_refuses_the_values_it_sets_itself() -> None:
     assert r.returncode == 2 and 'set by eha run itself (use --duration)' in r.stderr, r.stderr
     r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'run', '--delay', '0'],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and '--delay must be an integer in [1, 10]' in r.stderr, r.stderr
+    assert r.returncode == 2 and '--delay must be an integer in [1, 20]' in r.stderr, r.stderr

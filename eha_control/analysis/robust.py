@@ -18,15 +18,15 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from eha_control.core.backend import VECTOR
 from eha_control.core.controller import Controller
-from eha_control.core.metrics import TRANSIENT_S
+from eha_control.analysis.loop import LoopTiming, run_loop
+from eha_control.core.metrics import column_metrics
 from eha_control.core.model import etd_advance, etd_matrices, stack_matrices
 from eha_control.params import controller_config, reference_from
 from eha_sim.config import plant_config
@@ -66,6 +66,61 @@ def draw_factors(n: int, spread: float, seed: int) -> dict[str, np.ndarray]:
 
 
 # --------------------------------------------------------------------------- the batch
+class BatchPlant:
+    """N plants on arrays for ``loop.run_loop``: ``model.etd_advance`` with per-run
+    coefficients, each run's ``SensorNoise`` stream (drawn up front, the same normals), and
+    a run that leaves the envelope frozen where it left it."""
+
+    def __init__(self, pcs: list[Any], seeds: np.ndarray, n: int) -> None:
+        pc0 = pcs[0]
+        n_runs = len(pcs)
+        dt = 1.0 / pc0.rate_hz
+        substeps = max(1, math.ceil(dt / pc0.max_step - 1e-9))
+        h = dt / substeps
+        mats = stack_matrices([etd_matrices(pc.params, h) for pc in pcs])
+        mod_w = 2.0 * math.pi * pc0.load.mod_freq_hz if pc0.load.case == 2 else 0.0
+        self._advance = etd_advance.vector(
+            mats['e'], mats['p1'], mats['p2'], mats['inv_m'], mats['valve_gain'], mats['Ps'],
+            mats['d'], mats['h'], substeps, mod_w, pc0.stroke)
+        self.mL = np.array([pc.load.mL for pc in pcs])
+        self.ps = np.array([pc.params.Ps for pc in pcs])
+        self.lim = pc0.i_max
+        self.dt = dt
+        self.x = np.repeat(np.asarray(pc0.x0, dtype=float)[:, None], n_runs, axis=1)  # (3, N)
+        self.alive = np.ones(n_runs, dtype=bool)
+        self.k = 0
+        cfg = pc0.noise
+        self.sigma = cfg.sigma
+        self.noise = None
+        if cfg.enabled:  # run i draws exactly what SensorNoise(seed_i) would
+            self.noise = np.empty((3, n, n_runs))
+            for i, seed in enumerate(seeds):
+                self.noise[:, :, i] = np.random.default_rng(int(seed)).standard_normal((n, 3)).T
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The sensors of every run at the current sample."""
+        x1, x2, x3 = self.x
+        if self.noise is None:
+            return x1, x2, x3
+        s, nz, k = self.sigma, self.noise, self.k
+        return x1 + s[0] * nz[0, k], x2 + s[1] * nz[1, k], x3 + s[2] * nz[2, k]
+
+    def advance(self, u: np.ndarray) -> None:
+        """One sample period with ``u`` held (the runs that diverged stay where they were)."""
+        alive = self.alive
+        u = np.clip(np.where(alive, u, 0.0), -self.lim, self.lim)
+        x1, x2, x3 = self.x
+        new = np.array(self._advance(x1, x2, x3, u, self.k * self.dt, 0.0, self.mL))
+        self.x = np.where(alive, new, self.x)
+        self.k += 1
+
+    def stop(self) -> bool:
+        """Freeze the runs that left the envelope; True once none is left."""
+        x1, _x2, x3 = self.x
+        self.alive &= np.isfinite(x1) & (np.abs(x1) < 1.0) & (np.abs(x3) < 10.0 * self.ps)
+        return not bool(np.any(self.alive))
+
+
 def simulate_batch(
     params: dict[str, dict[str, Any]],
     factors: dict[str, np.ndarray],
@@ -90,10 +145,9 @@ def simulate_batch(
     if unknown:
         msg = f'cannot draw {sorted(unknown)}; drawn parameters are {", ".join(DRAWN)}'
         raise ValueError(msg)
+    timing = LoopTiming.from_params(params, delay)
     cc = controller_config(ctl)
     if ctl.get('controller') == 'flatness':
-        from dataclasses import replace
-
         cc = replace(cc, observer=False)
     pcs = []
     for i in range(n_runs):
@@ -105,93 +159,37 @@ def simulate_batch(
     if abs(pc0.rate_hz - cc.rate_hz) > 1e-9 * pc0.rate_hz:
         msg = f'eha_sim.rate_hz ({pc0.rate_hz}) and eha_controller.rate_hz ({cc.rate_hz}) differ'
         raise ValueError(msg)
-    if seeds is None:
-        seeds = int(sim['seed']) + np.arange(n_runs)
-    seeds = np.asarray(seeds, dtype=np.int64)
+    seeds = np.asarray(int(sim['seed']) + np.arange(n_runs) if seeds is None else seeds,
+                       dtype=np.int64)
     reference = reference_from(params['eha_reference'])
-    dt = 1.0 / pc0.rate_hz
-    substeps = max(1, math.ceil(dt / pc0.max_step - 1e-9))
-    h = dt / substeps
-    if cc.design not in ('cascade', 'poles', 'discrete'):
-        msg = f'eha robust: design {cc.design!r} is not vectorised'
-        raise ValueError(msg)
     ctrl = Controller(cc, VECTOR, n_runs)
     n = int(round(duration * pc0.rate_hz)) + 1
+    dt = 1.0 / pc0.rate_hz
     t = np.arange(n) * dt
-
-    # sensor noise: run i draws exactly what SensorNoise(seed_i) would, 3 normals per sample
-    noise_cfg = pc0.noise
-    sig = noise_cfg.sigma
-    if noise_cfg.enabled:
-        noise = np.empty((3, n, n_runs))
-        for i, s in enumerate(seeds):
-            noise[:, :, i] = np.random.default_rng(int(s)).standard_normal((n, 3)).T
-    mL = np.array([pc.load.mL for pc in pcs])
-    mod_w = 2.0 * math.pi * pc0.load.mod_freq_hz if pc0.load.case == 2 else 0.0
-    mats = stack_matrices([etd_matrices(pc.params, h) for pc in pcs])
-    advance = etd_advance.vector(mats['e'], mats['p1'], mats['p2'], mats['inv_m'],
-                                 mats['valve_gain'], mats['Ps'], mats['d'], mats['h'],
-                                 substeps, mod_w)
-    a_plant, a_model = pc0.params.A, cc.model.A
-    lim_plant = pc0.i_max
-    ps_plant = np.array([pc.params.Ps for pc in pcs])
-    pos_limit = noise_cfg.position_range / 2.0
-
-    x = np.repeat(np.asarray(pc0.x0, dtype=float)[:, None], n_runs, axis=1)  # (3, N)
-    alive = np.ones(n_runs, dtype=bool)
-    x1_hist = np.full((n, n_runs), np.nan)
-    u_hist = np.full((n, n_runs), np.nan)
+    plant = BatchPlant(pcs, seeds, n)
+    x1_hist, u_hist = np.full((n, n_runs), np.nan), np.full((n, n_runs), np.nan)
     x_hist = np.full((n, n_runs, 3), np.nan) if record else None
-    ref_hist = np.empty(n)
-    in_flight: deque[np.ndarray] = deque(np.zeros(n_runs) for _ in range(delay))
+    ref_hist = np.array([reference.sample(tk)[0] for tk in t])
+
+    def keep(k: int, _y: Any, uk: np.ndarray, _source: int) -> None:
+        x1, x2, x3 = plant.x
+        alive = plant.alive
+        x1_hist[k] = np.where(alive, x1, np.nan)
+        u_hist[k] = np.where(alive, uk, np.nan)
+        if x_hist is not None:
+            x_hist[k, :, 0], x_hist[k, :, 1], x_hist[k, :, 2] = x1, x2, x3
 
     with np.errstate(all='ignore'):
-        for k in range(n):
-            tk = k * dt
-            x1, x2, x3 = x[0], x[1], x[2]
-            if noise_cfg.enabled:
-                y1 = x1 + sig[0] * noise[0, k]
-                y2 = x2 + sig[1] * noise[1, k]
-                y3 = x3 + sig[2] * noise[2, k]
-            else:
-                y1, y2, y3 = x1, x2, x3
-            y3 = (a_plant * y3) / a_model
-            uk = ctrl.step(tk, y1, y2, y3, reference.sample(ctrl.ref_time(tk)))
-            in_flight.append(uk)
-            ua = in_flight.popleft()
-            ref_hist[k] = reference.sample(tk)[0]
-            x1_hist[k] = np.where(alive, x1, np.nan)
-            u_hist[k] = np.where(alive, uk, np.nan)
-            if x_hist is not None:
-                x_hist[k, :, 0], x_hist[k, :, 1], x_hist[k, :, 2] = x1, x2, x3
-            alive &= np.isfinite(x1) & (np.abs(x1) < 1.0) & (np.abs(x3) < 10.0 * ps_plant)
-            if k == n - 1:
-                break
-            u = np.clip(np.where(alive, ua, 0.0), -lim_plant, lim_plant)
-            x = np.where(alive, np.array(advance(x1, x2, x3, u, tk, 0.0, mL)), x)
-
-    # metrics.compute_metrics, column by column
-    e1 = x1_hist - ref_hist[:, None]
-    after = t >= TRANSIENT_S
-    finite = np.all(np.isfinite(e1), axis=0) & np.all(np.isfinite(u_hist), axis=0)
-    e_after = e1[after]
-    rms = np.sqrt(np.mean(e_after**2, axis=0))
-    mx = np.max(np.abs(e_after), axis=0)
-    i_lim = min(cc.i_max, pc0.i_max)
-    at_limit = np.abs(u_hist) >= i_lim * (1.0 - 1e-9)
-    late = t >= 0.5 * duration
-    saturated_late = np.any(at_limit & late[:, None], axis=0)
-    left_range = np.any(np.abs(x1_hist) > pos_limit, axis=0)
-    stable = finite & alive & ~saturated_late & ~left_range & (t[-1] >= duration - 1.5 * dt)
-    peak_u = np.max(np.abs(u_hist), axis=0)
-    rms_u = np.sqrt(np.mean(u_hist**2, axis=0))
-    bad = ~finite
-    for arr in (rms, mx, peak_u, rms_u):
-        arr[bad] = np.nan
+        run_loop(plant, ctrl, reference, timing, n, (pc0.params.A, cc.model.A), keep)
+    cols = column_metrics(t=t, x1=x1_hist, x1d=ref_hist, u=u_hist,
+                          i_max=min(cc.i_max, pc0.i_max),
+                          position_limit=pc0.noise.position_range / 2.0, alive=plant.alive,
+                          duration=duration)
     return BatchResult(
         factors={k_: np.asarray(v, dtype=float) for k_, v in factors.items()},
-        seeds=seeds, rms_e1_m=rms, max_abs_e1_m=mx, peak_abs_u_A=peak_u, rms_u_A=rms_u,
-        stable=stable, t=t, x=x_hist, u=u_hist if record else None,
+        seeds=seeds, rms_e1_m=cols['rms_e1_m'], max_abs_e1_m=cols['max_abs_e1_m'],
+        peak_abs_u_A=cols['peak_abs_u_A'], rms_u_A=cols['rms_u_A'], stable=cols['stable'],
+        t=t, x=x_hist, u=u_hist if record else None,
         wall_s=time.perf_counter() - t_start, cpu_s=time.process_time() - c_start)
 
 

@@ -56,16 +56,16 @@ commands already in flight and evaluate the law for the time the new command act
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from eha_control.core.backend import SCALAR
-from eha_control.core.controller import (Controller, ControllerConfig, RefSample, build_law,
-                                         exact_sign)
+from eha_control.core.backend import kernel
+from eha_control.core.controller import Controller, ControllerConfig, RefSample
 from eha_control.core.laws import pole_pair
-from eha_control.core.model import EHAParams, ETDIntegrator, expm, linear_matrix
+from eha_control.core.model import EHAParams, expm, linear_matrix
 
 __all__ = [
     'CONTROLLERS',
@@ -94,49 +94,6 @@ class SampledController(Protocol):
     def ref_time(self, t: float) -> float: ...
 
     def reset(self) -> None: ...
-
-
-# --------------------------------------------------------------------------- shared pieces
-class _Predicting:
-    """Delay compensation and current limit shared by the baselines (as in ``Controller``)."""
-
-    def __init__(self, cfg: ControllerConfig) -> None:
-        self.cfg = cfg
-        self.dt = cfg.dt
-        self._predictor = (ETDIntegrator(cfg.model, self.dt).build(SCALAR)
-                           if cfg.delay_comp > 0 else None)
-        self.u_prev = 0.0
-        self.pending: deque[float] = deque([0.0] * cfg.delay_comp)
-        self.predicted = (0.0, 0.0, 0.0)
-
-    def _reset_common(self) -> None:
-        self.u_prev = 0.0
-        self.pending = deque([0.0] * self.cfg.delay_comp)
-        self.predicted = (0.0, 0.0, 0.0)
-
-    def ref_time(self, t: float) -> float:
-        """The time whose reference sample ``step`` needs for the state sampled at ``t``."""
-        return t + self.cfg.delay_comp * self.dt + self.cfg.lead_s
-
-    def _predict(self, x1: float, x2: float, x3: float, tau: float
-                 ) -> tuple[float, float, float]:
-        """The state ``delay_comp`` samples ahead with a constant load force ``tau``."""
-        if self._predictor is None:
-            return (x1, x2, x3)
-        for u in self.pending:
-            x1, x2, x3 = self._predictor(x1, x2, x3, u, 0.0, tau, 0.0)
-        return (x1, x2, x3)
-
-    def _finish(self, u: float) -> float:
-        if not math.isfinite(u):
-            u = 0.0
-        lim = self.cfg.i_max
-        u = lim if u > lim else (-lim if u < -lim else u)
-        self.u_prev = u
-        if self._predictor is not None:
-            self.pending.append(u)
-            self.pending.popleft()
-        return u
 
 
 # --------------------------------------------------------------------------- DOB
@@ -170,34 +127,32 @@ class DisturbanceObserver:
         return d_hat
 
 
-class DOBController(_Predicting):
+class DOBController(Controller):
     """Near-IO-linearising cascade (11) with the load replaced by a Q-filter DOB estimate.
 
-    The configured design's law (``Controller``'s own) with the load model tau_L = d_hat, a
-    constant over the prediction (tau_L' = 0)."""
+    ``Controller`` (the configured design's law, the delay compensation, horizons) with the
+    load model tau_L = d_hat, a constant over the prediction (tau_L' = 0), in place of the
+    observer's mL_hat sin(d x1); no flow-gain estimate."""
 
     def __init__(self, cfg: ControllerConfig, bandwidth: float) -> None:
-        super().__init__(cfg)
-        self.dob = DisturbanceObserver(cfg.model, bandwidth, self.dt)
-        law = build_law(cfg)
-        self._law = exact_sign(law) if cfg.sign_mode == 'numerator' else law
-        self.reset()
+        self.dob = DisturbanceObserver(cfg.model, bandwidth, cfg.dt)
+        super().__init__(replace(cfg, observer=False, flow_adapt=False))
 
     def reset(self) -> None:
         """Back to the start: no estimate, no commands in flight."""
+        super().reset()
         self.dob.reset()
-        self._reset_common()
         self.d_hat = 0.0
         self.mL_hat = math.nan
 
-    def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float:
-        """The current for the sample measured at ``t``."""
-        d_hat = self.d_hat = self.dob.update(y1, y2, y3)
-        x1, x2, x3 = self.predicted = self._predict(y1, y2, y3, d_hat)
-        r0, r1, r2, r3 = ref
-        u = self._law(x1, x2, x3, r0, r1, r2, r3, d_hat, 0.0,
-                      -1.0 if self.u_prev < 0.0 else 1.0)[0]
-        return self._finish(u)
+    def observe(self, y1: float, y2: float, y3: float) -> None:
+        """One measured sample: the disturbance observer."""
+        super().observe(y1, y2, y3)
+        self.d_hat = self.dob.update(y1, y2, y3)
+
+    def load_models(self) -> tuple[float, float, float, float]:
+        """The lumped force d_hat, in the law and in the prediction."""
+        return self.d_hat, 0.0, self.d_hat, 0.0
 
 
 # --------------------------------------------------------------------------- PID
@@ -251,33 +206,50 @@ def pid_gains(p: EHAParams, bandwidth: float, zeta: float, dt: float) -> PIDGain
     return PIDGains(float(k[0]), float(k[3]), float(k[1]), float(k[2]))
 
 
-class PIDController(_Predicting):
-    """PID + pressure feedback with velocity and acceleration feed-forward (see module doc)."""
+@kernel
+def pid_law(p: EHAParams, g: PIDGains) -> Callable[..., Any]:
+    """PID + pressure feedback + velocity/acceleration feed-forward in the laws' signature:
+    ``bias`` carries the integral of e1, ``amp`` and ``sign_u`` are unused."""
+    m, a_, k, b, alpha, beta = p.m, p.A, p.k, p.b, p.alpha, p.beta
+    kq = p.valve_gain * math.sqrt(p.Ps)
+
+    def law(x1: Any, x2: Any, x3: Any, r0: float, r1: float, r2: float, r3: float,
+            integral: Any, _amp: Any, _sign_u: Any) -> tuple[Any, ...]:
+        x3ff = (m * r2 + b * r1 + k * r0) / a_
+        e1, e2, e3 = x1 - r0, x2 - r1, x3 - x3ff
+        u_ff = (alpha * r1 + beta * x3ff) / kq
+        u = u_ff - g.kp * e1 - g.ki * integral - g.kd * e2 - g.kpf * e3
+        return u, u * kq, e1, e2, e3, x3ff, 0.0
+
+    return law
+
+
+class PIDController(Controller):
+    """PID + pressure feedback with velocity and acceleration feed-forward (see module doc):
+    ``Controller``'s delay compensation and horizons around ``pid_law``, the prediction with
+    no load, the integral frozen over a horizon and advanced once per command."""
 
     def __init__(self, cfg: ControllerConfig, bandwidth: float, zeta: float) -> None:
-        super().__init__(cfg)
-        self.gains = pid_gains(cfg.model, bandwidth, zeta, self.dt)
-        p = cfg.model
-        self.kq = p.valve_gain * math.sqrt(p.Ps)
-        self.reset()
+        self.gains = pid_gains(cfg.model, bandwidth, zeta, cfg.dt)
+        super().__init__(replace(cfg, observer=False, flow_adapt=False, sign_mode='previous'))
+        self._law = pid_law(cfg.model, self.gains)
 
     def reset(self) -> None:
-        self._reset_common()
+        """Back to the start: an empty integral, no commands in flight."""
+        super().reset()
         self.integral = 0.0
         self.mL_hat = math.nan
 
-    def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float:
-        cfg, p, g = self.cfg, self.cfg.model, self.gains
-        x1, x2, x3 = self.predicted = self._predict(y1, y2, y3, 0.0)
-        r0, r1, r2, _ = ref
-        x3ff = (p.m * r2 + p.b * r1 + p.k * r0) / p.A
-        e1, e2, e3 = x1 - r0, x2 - r1, x3 - x3ff
-        u_ff = (p.alpha * r1 + p.beta * x3ff) / self.kq
-        u = u_ff - g.kp * e1 - g.ki * self.integral - g.kd * e2 - g.kpf * e3
-        lim = cfg.i_max
-        if -lim < u < lim:  # conditional integration (anti-windup)
-            self.integral += self.dt * e1
-        return self._finish(u)
+    def load_models(self) -> tuple[float, float, float, float]:
+        """The integral of e1 to the law; no load in the prediction."""
+        return self.integral, 0.0, 0.0, 0.0
+
+    def planned_first(self, out: tuple[Any, ...], x1: Any, r0: float) -> None:
+        """Conditional integration (anti-windup): e1 of the command's first sample, unless
+        its current is at the limit."""
+        lim = self.cfg.i_max
+        if -lim < out[0] < lim:
+            self.integral += self.dt * out[2]
 
 
 # --------------------------------------------------------------------------- factory

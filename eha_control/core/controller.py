@@ -177,8 +177,9 @@ class Controller:
         self._law = exact_sign.build(backend, law) if cfg.sign_mode == 'numerator' else law
         self._finish = limit_current.build(backend, cfg.i_max)
         self._sign_of = sign_of.build(backend)
-        self._predict_step = (ETDIntegrator(cfg.model, self.dt).build(backend)
-                              if cfg.delay_comp > 0 else None)
+        #: the model's one-sample step, for the prediction (needed with a delay, or with
+        #: horizons longer than one sample; built always, it costs nothing unused)
+        self._predict_step = ETDIntegrator(cfg.model, self.dt).build(backend)
         self.flow = (FlowGainEstimator(cfg.model, self.dt, cfg.flow_adapt_rate,
                                        cfg.flow_adapt_filter, cfg.flow_adapt_leak, cfg.i_max,
                                        backend, n)
@@ -194,6 +195,7 @@ class Controller:
         #: the planned current by sample index: the newest horizon wins from its first sample
         #: on; samples never planned read 0 A (the plant's current before the first command)
         self.plan_memory: dict[int, Any] = {}
+        self._batch: list[tuple[int, Any, Any, Any]] = []  #: observed since the last plan
         self.pressures: list[Any] = []  #: the law's desired pressure x3* of the last plan
         self.u_prev: Any = zero  #: the newest current planned
         self._last_sign: Any = self.backend.full(self.n, 1.0)  #: its sign
@@ -237,7 +239,7 @@ class Controller:
 
     def first_planned(self) -> int:
         """The first sample ``plan`` plans for: the newest observed one + delay_comp."""
-        return self.k + self.cfg.delay_comp
+        return self.k + self._delay
 
     def ref_times(self, n: int) -> list[float]:
         """The times [s] of the references ``plan`` needs for an ``n``-sample horizon."""
@@ -280,13 +282,10 @@ class Controller:
     def predict(self, t: float, x1: Any, x2: Any, x3: Any) -> tuple[Any, Any, Any]:
         """The state at the next horizon's first sample under the commands in flight,
         from the newest observed state (the controller's model, the estimates held)."""
-        advance = self._predict_step
-        if advance is None:
-            return (x1, x2, x3)
-        mL_hat, theta, get, zero, k = self.mL_hat, self.theta_hat, self.plan_memory.get, \
-            self._zero, self.k
+        advance, (_, _, mb, ma) = self._predict_step, self.load_models()
+        theta, get, zero, k = self.theta_hat, self.plan_memory.get, self._zero, self.k
         for i in range(self._delay):
-            x1, x2, x3 = advance(x1, x2, x3, theta * get(k + i, zero), 0.0, 0.0, mL_hat)
+            x1, x2, x3 = advance(x1, x2, x3, theta * get(k + i, zero), 0.0, mb, ma)
         return (x1, x2, x3)
 
     def observe(self, y1: Any, y2: Any, y3: Any) -> None:
@@ -298,21 +297,38 @@ class Controller:
         if flow is not None:  # the command over [t_{k-1}, t_k)
             flow.u_hold = self.plan_memory.get(k - 1, self._zero)
             self.theta_hat = flow.update(y2, y3)
-        self.plan_memory.pop(k - 2, None)  # read for the last time above
-        self._y = (y1, y2, y3)
+        self._batch.append((k, y1, y2, y3))
 
     def plan(self, refs: list[RefSample]) -> list[Any]:
-        """The currents for ``len(refs)`` samples from ``first_planned()`` on, from the newest
-        observed state; ``refs[i]`` is the reference at ``ref_times(len(refs))[i]``."""
-        x1, x2, x3 = self._y
+        """The currents for ``len(refs)`` samples from ``first_planned()`` on;
+        ``refs[i]`` is the reference at ``ref_times(len(refs))[i]``.
+
+        The horizon starts from the state predicted at its first sample: from the one sample
+        observed since the last plan, or, when a message brought several, the mean of each
+        one's prediction (the position noise of one sample would otherwise steer the whole
+        horizon: with 5 samples per message, 8.2 um RMS e1 against 4.6 um averaged)."""
         first = self.k + self._delay
         memory = self.plan_memory
-        mL_hat, theta, law, finish = self.mL_hat, self.theta_hat, self._law, self._finish
+        theta, law, finish = self.theta_hat, self._law, self._finish
+        lb, la, mb, ma = self.load_models()
         advance = self._predict_step
-        if advance is not None:  # predict(), written in: over the commands in flight
-            get, zero, k = memory.get, self._zero, self.k
-            for i in range(self._delay):
-                x1, x2, x3 = advance(x1, x2, x3, theta * get(k + i, zero), 0.0, 0.0, mL_hat)
+        get, zero = memory.get, self._zero
+        batch = self._batch
+        if len(batch) == 1:  # predict(), written in: over the commands in flight
+            k, x1, x2, x3 = batch[0]
+            for i in range(k, first):
+                x1, x2, x3 = advance(x1, x2, x3, theta * get(i, zero), 0.0, mb, ma)
+        else:  # every sample of the message predicted to ``first``, then averaged
+            s1 = s2 = s3 = 0.0
+            for kj, x1, x2, x3 in batch:
+                for i in range(kj, first):
+                    x1, x2, x3 = advance(x1, x2, x3, theta * get(i, zero), 0.0, mb, ma)
+                s1, s2, s3 = s1 + x1, s2 + x2, s3 + x3
+            n = len(batch)
+            x1, x2, x3 = s1 / n, s2 / n, s3 / n
+        for i in range(batch[0][0] - 1, self.k):
+            memory.pop(i, None)  # read for the last time (the next sample reads the k-th)
+        batch.clear()
         self.predicted = (x1, x2, x3)
         # Remark 2: the sign of the current planned for the sample before (the newest one
         # planned, when the horizons follow each other sample by sample)
@@ -320,24 +336,35 @@ class Controller:
                 else self._sign_of(memory.get(first - 1, self._zero)))
         if len(refs) == 1:  # one sample: no model step after it
             r0, r1, r2, r3 = refs[0]
-            out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, 0.0, mL_hat, sign)
+            out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign)
             u, sign = finish(out[0], theta)
             memory[first] = u
             currents, pressures = [u], [out[5]]
+            self.planned_first(out, x1, r0)
         else:
             currents, pressures = [], []
             for r0, r1, r2, r3 in refs:
-                out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, 0.0, mL_hat, sign)
+                out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign)
                 u, sign = finish(out[0], theta)
+                if not currents:
+                    self.planned_first(out, x1, r0)
                 currents.append(u)
                 pressures.append(out[5])
                 memory[first + len(currents) - 1] = u
-                if advance is not None:  # (without a model later elements see x as is)
-                    x1, x2, x3 = advance(x1, x2, x3, theta * u, 0.0, 0.0, mL_hat)
+                x1, x2, x3 = advance(x1, x2, x3, theta * u, 0.0, mb, ma)
         self.pressures = pressures
         self.u_prev = u
         self._last_sign, self._last_planned = sign, first + len(refs) - 1
         return currents
+
+    def load_models(self) -> tuple[Any, Any, Any, Any]:
+        """The load tau_L = bias + amp sin(d x) the law and the prediction use: (law bias,
+        law amp, model bias, model amp); here the observer's mL_hat in both."""
+        return 0.0, self.mL_hat, 0.0, self.mL_hat
+
+    def planned_first(self, out: tuple[Any, ...], x1: Any, r0: float) -> None:
+        """Called with the law's output for the first sample of every horizon (a hook for
+        controllers with a state that integrates along the plan, see ``baselines``)."""
 
     def step(self, t: float, y1: Any, y2: Any, y3: Any, ref: RefSample) -> Any:
         """``observe`` the sample measured at ``t``, then ``plan`` one sample: its current."""

@@ -190,7 +190,8 @@ def stack_matrices(mats: Sequence[EtdMatrices]) -> dict[str, Any]:
 
 @kernel
 def etd_advance(e: Any, p1: Any, p2: Any, inv_m: Any, valve_gain: Any, Ps: Any, d: float,
-                h: float, substeps: int = 1, mod_w: float = 0.0) -> Callable[..., Any]:
+                h: float, substeps: int = 1, mod_w: float = 0.0, stroke: float = 0.0
+                ) -> Callable[..., Any]:
     """ETDRK2 (Cox & Matthews 2002, eq. 22) over ``substeps`` steps of ``h``, current held.
 
     x' = L x + N(t, x) with N = [0, -tau_L / m, gamma kv sqrt(Ps - sgn(u) x3) u] and the load
@@ -201,7 +202,9 @@ def etd_advance(e: Any, p1: Any, p2: Any, inv_m: Any, valve_gain: Any, Ps: Any, 
         x_next = a + h phi2(Lh) (N(t + h, a) - N(t, x))
 
     ``advance(x1, x2, x3, u, t0, bias, amp) -> (x1, x2, x3)``, the orifice root clamped at 0
-    where the load pressure reaches the supply.  The plant (its own parameters, the true
+    where the load pressure reaches the supply.  With ``stroke`` > 0 the cylinder has end
+    stops at +-stroke: a piston that reaches one stops there (inelastic contact: x1 clamped,
+    an outward velocity zeroed after each step; the pressure goes on building).  The plant (its own parameters, the true
     load), the controller's prediction (the model, mL_hat) and the batch (arrays of runs) all
     step through this one kernel.
     """
@@ -210,6 +213,7 @@ def etd_advance(e: Any, p1: Any, p2: Any, inv_m: Any, valve_gain: Any, Ps: Any, 
     (q00, q01), (q10, q11), (q20, q21) = p2
     g, ps = valve_gain, Ps
     modulated = mod_w != 0.0
+    stops = stroke > 0.0
     steps = range(substeps)
 
     def advance(x1: Any, x2: Any, x3: Any, u: Any, t0: float, bias: Any, amp: Any
@@ -233,6 +237,10 @@ def etd_advance(e: Any, p1: Any, p2: Any, inv_m: Any, valve_gain: Any, Ps: Any, 
             x1 = y1 + q00 * d2 + q01 * d3
             x2 = y2 + q10 * d2 + q11 * d3
             x3 = y3 + q20 * d2 + q21 * d3
+            if stops:
+                high, low = x1 > stroke, x1 < -stroke
+                x2 = sel(high, sel(x2 > 0.0, 0.0, x2), sel(low, sel(x2 < 0.0, 0.0, x2), x2))
+                x1 = sel(high, stroke, sel(low, -stroke, x1))
         return x1, x2, x3
 
     return advance
@@ -250,11 +258,12 @@ class ETDIntegrator:
         self.matrices = etd_matrices(p, h)
         self._step = self.build(SCALAR)
 
-    def build(self, backend: Backend, substeps: int = 1, mod_w: float = 0.0) -> Any:
+    def build(self, backend: Backend, substeps: int = 1, mod_w: float = 0.0,
+              stroke: float = 0.0) -> Any:
         """``etd_advance`` over these matrices for ``backend``."""
         m = self.matrices
         return etd_advance.build(backend, m.e, m.p1, m.p2, m.inv_m, m.valve_gain, m.Ps, m.d,
-                                 m.h, substeps, mod_w)
+                                 m.h, substeps, mod_w, stroke)
 
     def step(self, x1: float, x2: float, x3: float, u: float, bias: float = 0.0,
              amp: float = 0.0) -> tuple[float, float, float]:

@@ -125,11 +125,17 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'velocity_noise_std': _nonneg(0.0, 'velocity noise sigma', 'm/s'),
         'max_step': _f(1.0e-4, 'largest plant integration step', 's', 0.0, 1.0e-3, lo_open=True),
         'i_max': _pos(0.05, 'valve current limit applied by the plant', 'A'),
-        'command_delay': Spec(int, 1, 'samples from a joint_states sample to the interval '
-                              'its valve_command is applied over: the command computed from '
-                              'sample k acts from t_{k+d}, so it has d sample periods to '
-                              "arrive (set the controller's delay_comp to the same d)", '',
-                              1, 10, read_only=True),
+        'command_delay': Spec(int, 1, 'the command deadline d in samples: the horizon '
+                              'that answers a message whose newest sample is k starts at '
+                              'sample k + d, so it has d sample periods to arrive (set the '
+                              "controller's delay_comp to the same d)", '', 1, 20,
+                              read_only=True),
+        'samples_per_message': Spec(int, 1, 'samples M per joint_state_series message (and '
+                                    'per observation message): the loop runs on every '
+                                    'sample, the messages at rate_hz / M', '', 1, 50,
+                                    read_only=True),
+        'stroke': _pos(0.05, 'cylinder end stops at +-stroke: the piston stops there '
+                       '(inelastic contact, counted)', 'm'),
     },
     'eha_controller': {
         **_SHARED,
@@ -156,7 +162,11 @@ SCHEMA: dict[str, dict[str, Spec]] = {
                           "or 'numerator' (exact: the sign of the bracket)", '',
                           choices=('previous', 'numerator')),
         'delay_comp': Spec(int, 1, 'samples of transport delay compensated by prediction',
-                           '', 0, 10),
+                           '', 0, 20),
+        'horizon': Spec(int, 1, 'currents per valve_command: the plan for this many samples '
+                        'from the deadline on (packetized predictive control); at least '
+                        'samples_per_message, more to ride through late or lost commands',
+                        '', 1, 200, read_only=True),
         'lead_s': _nonneg(0.0, 'extra reference lead beyond the compensated delay', 's', 0.1),
         'i_max': _pos(0.05, 'controller current limit', 'A'),
         # --- valve-flow gain estimate (eha_control.core.flow_adapt, issue 7 part 3) ---
