@@ -2,6 +2,7 @@
 #
 #   make demo    set up .venv, run the demo, write its outputs under runs/demo/
 #   make test    set up .venv (and .venv-colcon for test/test_colcon.py), run every test
+#   make test-unit   the pure tier only (no DDS, nothing slow): the edit-test loop, <= 60 s
 #   make bench   measure the loop against its limits (JSON)
 #
 # `make venv` is idempotent: a stamp file records a finished install and is redone only when
@@ -31,11 +32,12 @@ COLCON_PINS := colcon-common-extensions==0.3.0 ros-jazzy-ament-package==0.16.4 '
 
 PIP := -m pip --disable-pip-version-check --no-input install -q
 
-.PHONY: help venv colcon-venv demo test bench
+.PHONY: help venv colcon-venv demo test test-unit bench
 
 help:
 	@echo 'make demo   - set up .venv and run the demo (outputs in runs/demo/)'
 	@echo 'make test   - set up .venv and .venv-colcon, run every test'
+	@echo 'make test-unit - the pure tier: no ROS processes, nothing slow (markers: pytest.ini)'
 	@echo 'make bench  - measure the loop against its limits (JSON)'
 	@echo 'make venv   - only create/update .venv'
 
@@ -83,8 +85,14 @@ demo: venv
 	$(VENV)/bin/eha run --params config/eha.yaml --mode realtime --case 1 --duration 5 --delay 2 \
 		--realtime-priority 50 --bag runs/demo/bag
 
+# Every test.  EHA_REQUIRE_ROS=1: a test skipped because an import failed (rclpy, rosbags, ...)
+# fails instead (test/conftest.py), so a broken install cannot pass as skips.
 test: venv colcon-venv
-	$(VPY) -m pytest -q test
+	EHA_REQUIRE_ROS=1 $(VPY) -m pytest -q test
+
+# The pure tier (markers in pytest.ini): no rclpy/DDS processes, no test over a few seconds.
+test-unit: venv
+	$(VPY) -m pytest -q -m 'not ros and not slow' test
 
 bench: venv
 	$(VENV)/bin/eha bench --json

@@ -1,13 +1,12 @@
 """Shared helpers for the ROS tests (test/test_ros_*.py): real node processes, real DDS.
 
-Every test gets a private ``ROS_DOMAIN_ID`` (10-29 on this machine) and discovery limited to
-localhost; every process a test starts is ended by the test (``NodeProcess.stop``), and every
+Every test gets a private ``ROS_DOMAIN_ID`` (10-29 on this machine; the ``domain`` fixture of
+conftest.py) and discovery limited to localhost; every process a test starts is ended by the test (``NodeProcess.stop``), and every
 in-test listener has its own ``rclpy.Context``.
 """
 
 from __future__ import annotations
 
-import fcntl
 import os
 import signal
 import subprocess
@@ -18,7 +17,6 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parent.parent
@@ -39,36 +37,6 @@ MODULES = {
     'eha_controller': 'eha_control.ros.controller_node',
     'eha_reference': 'eha_control.ros.reference_node',
 }
-
-
-@pytest.fixture
-def domain() -> Iterable[int]:
-    """A private ROS_DOMAIN_ID in 10-29 for one test: no DDS port of it bound on this host,
-    and claimed with a lock file, so two test runs at once (another engineer running these
-    tests too) never share a domain."""
-    from eha_control.cli.bringup import bound_udp_ports
-
-    bound = bound_udp_ports()
-    start = os.getpid() % 20
-    for i in range(20):
-        d = 10 + (start + i) % 20
-        base = 7400 + 250 * d
-        if any(p in bound for p in range(base, base + 250)):
-            continue
-        f = open(f'/tmp/eha_ros_test_domain_{d}.lock', 'w')  # noqa: SIM115
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
-            continue
-        try:
-            yield d
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-            f.close()
-        return
-    msg = 'no free ROS_DOMAIN_ID in 10-29 on this host'
-    raise RuntimeError(msg)
 
 
 def eha_run_cmd(*args: str) -> list[str]:

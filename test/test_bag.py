@@ -125,6 +125,8 @@ def test_garbage_is_an_error_not_a_crash(tmp_path: Path):
     assert list(it) == [] and how['intact'] is False
 
 
+@pytest.mark.ros
+@pytest.mark.realtime
 def test_recorder_killed_with_sigkill_is_recovered_by_repair(tmp_path: Path):
     pytest.importorskip('rclpy')
     from recording_helpers import (

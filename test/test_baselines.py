@@ -165,6 +165,7 @@ def paper_runs() -> dict[str, object]:
     return out
 
 
+@pytest.mark.slow
 def test_dob_bandwidth_trade_off(paper_runs: dict) -> None:
     low, high = paper_runs['dob_low'], paper_runs['dob_high']
     assert low.metrics['stable'] and high.metrics['stable']

@@ -14,6 +14,8 @@ import pytest
 
 pytest.importorskip('rclpy')
 
+pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.slow]
+
 REPO = Path(__file__).resolve().parents[1]
 REALTIME_KEYS = ('loop_rate_hz', 'period_p50_us', 'period_p99_us', 'period_max_us',
                  'rtt_p50_us', 'rtt_p99_us', 'lost_commands', 'cpu_percent',

@@ -40,6 +40,9 @@ SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'config',
            'eha_control', 'eha_sim', 'eha_msgs_py')
 BUILD_TIMEOUT_S = 180
 
+#: two colcon builds of the package (5-10 s each on the 2-core VM)
+pytestmark = pytest.mark.slow
+
 
 def _find_colcon() -> tuple[Path | None, str]:
     """The colcon executable, installing it with ``make colcon-venv`` if needed."""

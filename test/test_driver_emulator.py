@@ -26,6 +26,8 @@ from eha_msgs_py import contract as C  # noqa: E402
 DURATION = 3.0
 
 
+@pytest.mark.ros
+@pytest.mark.realtime
 def test_eha_run_plant_emulator_tracks(tmp_path):
     # the default design (config/eha.yaml): the emulator's two unsynchronised clocks add a
     # sample of delay, which it takes in its stride (offline, 2 samples: 8 um RMS on this step)
@@ -76,6 +78,8 @@ def _until(pred, timeout):
     return False
 
 
+@pytest.mark.ros
+@pytest.mark.realtime
 def test_driver_faults_safe_state_and_recovery(tmp_path):
     values = params_with(STABLE_SETS + ('eha_sim.seed=4',))
     pf = write_params(tmp_path / 'p.yaml', values)
@@ -138,6 +142,8 @@ def test_driver_faults_safe_state_and_recovery(tmp_path):
     print(json.dumps({'fault_to_zero_current_s': (zero_after - t_kill) * 1e-9}))
 
 
+@pytest.mark.ros
+@pytest.mark.realtime
 def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path):
     values = params_with(STABLE_SETS + ('eha_sim.seed=6',))
     pf = write_params(tmp_path / 'p.yaml', values)

@@ -11,6 +11,8 @@ import pytest
 pytest.importorskip('rclpy')
 pytest.importorskip('rosbags')
 
+pytestmark = pytest.mark.ros
+
 from recording_helpers import (  # noqa: E402
     Procs,
     bag_counts,
@@ -23,13 +25,6 @@ from recording_helpers import (  # noqa: E402
 )
 
 TOPICS4 = 'joint_states,valve_command,applied_current,controller_state'
-
-
-@pytest.fixture
-def procs():
-    p = Procs()
-    yield p
-    p.close()
 
 
 def test_every_message_at_1khz_on_four_topics_is_in_the_bag(tmp_path: Path, procs: Procs):

@@ -7,9 +7,11 @@ import time
 
 import pytest
 
-from ros_util import MODULES, PAPER, Listener, domain, start_nodes, stop_all  # noqa: F401
+from ros_util import MODULES, PAPER, Listener, start_nodes, stop_all
 
 pytest.importorskip('rclpy')
+
+pytestmark = pytest.mark.ros
 
 from eha_control import params as P  # noqa: E402
 from eha_msgs_py import contract as C  # noqa: E402

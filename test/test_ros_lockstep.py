@@ -9,10 +9,12 @@ import subprocess
 import numpy as np
 import pytest
 
-from ros_util import (MODULES, REPO, STABLE_SETS, Listener, domain, eha_run_cmd,  # noqa: F401
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd,
                       params_with, ros_env, start_nodes, stop_all, write_params)
 
 pytest.importorskip('rclpy')
+
+pytestmark = pytest.mark.ros
 
 from eha_control.analysis import offline  # noqa: E402
 from eha_msgs_py import contract as C  # noqa: E402
@@ -131,6 +133,7 @@ def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
     assert summary['samples'] == n and summary['lost_commands'] == 0
 
 
+@pytest.mark.realtime
 def test_eha_run_one_process_realtime(tmp_path, domain):
     """``eha run --one-process`` in real time: one ``eha_composed`` process, a complete run,
     a stable loop (timing is not asserted: the numbers belong to ``eha bench``)."""

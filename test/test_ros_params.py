@@ -9,10 +9,12 @@ import time
 
 import pytest
 
-from ros_util import (PAPER, REPO, Listener, NodeProcess, domain, eha_run_cmd,  # noqa: F401
+from ros_util import (PAPER, REPO, Listener, NodeProcess, eha_run_cmd,
                       params_with, ros_env, write_params)
 
 pytest.importorskip('rclpy')
+
+pytestmark = pytest.mark.ros
 
 
 

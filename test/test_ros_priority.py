@@ -11,9 +11,11 @@ import time
 
 import pytest
 
-from ros_util import PAPER, NodeProcess, domain  # noqa: F401
+from ros_util import PAPER, NodeProcess
 
 pytest.importorskip('rclpy')
+
+pytestmark = pytest.mark.ros
 
 from eha_control.params.node_local import REALTIME_PRIORITY  # noqa: E402
 from eha_control.ros.runtime import apply_realtime_priority  # noqa: E402

@@ -11,10 +11,12 @@ import subprocess
 
 import pytest
 
-from ros_util import (REPO, STABLE_SETS, domain, eha_run_cmd, params_with,  # noqa: F401
+from ros_util import (REPO, STABLE_SETS, eha_run_cmd, params_with,
                       ros_env, write_params)
 
 pytest.importorskip('rclpy')
+
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 DURATION = 3.0
 

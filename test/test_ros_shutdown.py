@@ -9,10 +9,12 @@ import time
 
 import pytest
 
-from ros_util import (MODULES, REPO, STABLE_SETS, Listener, domain, eha_run_cmd,  # noqa: F401
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd,
                       params_with, ros_env, start_nodes, write_params)
 
 pytest.importorskip('rclpy')
+
+pytestmark = pytest.mark.ros
 
 
 def test_sigint_while_running_exits_zero_quickly(tmp_path, domain):

@@ -16,10 +16,12 @@ import time
 
 import pytest
 
-from ros_util import (MODULES, STABLE_SETS, Listener, domain, params_with,  # noqa: F401
+from ros_util import (MODULES, STABLE_SETS, Listener, params_with,
                       start_nodes, stop_all, write_params)
 
 pytest.importorskip('rclpy')
+
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 from eha_msgs_py import contract as C  # noqa: E402
 

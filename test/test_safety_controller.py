@@ -15,6 +15,8 @@ from safety_util import STABLE_SETS, Listener, Proc, diag_values, params_with, w
 
 pytest.importorskip('rclpy')
 
+pytestmark = pytest.mark.ros
+
 from eha_msgs_py import contract as C  # noqa: E402
 
 DOMAIN = 56

@@ -16,6 +16,8 @@ from safety_util import (STABLE_SETS, Listener, Proc, Responder, diag_values, pa
 
 pytest.importorskip('rclpy')
 
+pytestmark = pytest.mark.ros
+
 from eha_msgs_py import contract as C  # noqa: E402
 
 DOMAIN = 52

@@ -25,6 +25,8 @@ from safety_util import REPO, STABLE_SETS, children, env, params_with, write_par
 
 pytest.importorskip('rclpy')
 
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
+
 from eha_msgs_py import contract as C  # noqa: E402
 
 DOMAIN = 51

@@ -1,0 +1,135 @@
+"""Shared fixtures and the rules of the test tiers (markers are registered in pytest.ini).
+
+Tiers:
+
+* ``ros``      the test starts rclpy (an in-test node or node processes) and talks over DDS;
+* ``realtime`` its verdict depends on wall-clock timing (1 kHz loops, stall and latency bounds);
+* ``slow``     it takes more than a few seconds on the 2-core VM (see pytest.ini).
+
+``make test-unit`` runs ``-m "not ros and not slow"`` (the pure tier, no DDS); ``make test``
+runs everything, with ``EHA_REQUIRE_ROS=1``: there a test skipped because an import failed
+(``pytest.importorskip('rclpy')``, ``'rosbags'``, ...) is a failure, not a skip, so a broken
+install cannot turn the ROS suite into skips and a green run.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import sys
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:  # the helper modules (ros_util, safety_util, ...) sit here
+    sys.path.insert(0, str(HERE))
+
+#: set by ``make test``: a skip for a missing import fails the run
+REQUIRE_ENV = 'EHA_REQUIRE_ROS'
+
+
+def _require() -> bool:
+    return os.environ.get(REQUIRE_ENV, '') not in ('', '0')
+
+
+def _import_skip_reason(rep: Any) -> str | None:
+    """The reason of a skip raised by ``pytest.importorskip``, else None."""
+    if not rep.skipped:
+        return None
+    lr = rep.longrepr
+    reason = lr[2] if isinstance(lr, tuple) and len(lr) == 3 else str(lr)
+    return reason if 'could not import' in reason else None
+
+
+def _fail_import_skip(rep: Any) -> None:
+    reason = _import_skip_reason(rep)
+    if reason is None or not _require():
+        return
+    rep.outcome = 'failed'
+    rep.longrepr = (f'{REQUIRE_ENV}=1 (make test): this skip is a failure: {reason}\n'
+                    'make test installs every dependency (make venv); a missing import '
+                    'means a broken install, not a test that does not apply')
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector: Any) -> Iterator[None]:
+    """Module-level ``importorskip`` (the ROS and bag suites) under EHA_REQUIRE_ROS=1."""
+    outcome = yield
+    _fail_import_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: Any, call: Any) -> Iterator[None]:
+    """``importorskip`` inside a test or a fixture under EHA_REQUIRE_ROS=1."""
+    outcome = yield
+    _fail_import_skip(outcome.get_result())
+
+
+# -- ROS domains -------------------------------------------------------------------------
+
+@pytest.fixture
+def domain() -> Iterable[int]:
+    """A private ROS_DOMAIN_ID in 10-29 for one test: no DDS port of it bound on this host,
+    and claimed with a lock file, so two test runs at once (another engineer running these
+    tests too) never share a domain."""
+    from eha_control.cli.bringup import bound_udp_ports
+
+    bound = bound_udp_ports()
+    start = os.getpid() % 20
+    for i in range(20):
+        d = 10 + (start + i) % 20
+        base = 7400 + 250 * d
+        if any(p in bound for p in range(base, base + 250)):
+            continue
+        f = open(f'/tmp/eha_ros_test_domain_{d}.lock', 'w')  # noqa: SIM115
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            continue
+        try:
+            yield d
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
+        return
+    msg = 'no free ROS_DOMAIN_ID in 10-29 on this host'
+    raise RuntimeError(msg)
+
+
+# -- processes ---------------------------------------------------------------------------
+
+@pytest.fixture
+def procs() -> Iterable[Any]:
+    """``recording_helpers.Procs``: every process a test starts through it is ended after it."""
+    from recording_helpers import Procs
+
+    p = Procs()
+    yield p
+    p.close()
+
+
+# -- offline runs and the bags made from them ----------------------------------------------
+
+@pytest.fixture(scope='session')
+def offline_run() -> Any:
+    """``offline.simulate(config/eha.yaml, 0.6 s, delay 1)``: the run the report tests and
+    the no-rclpy check write as bags."""
+    from eha_control.analysis.offline import simulate
+    from eha_control.params import config_path, load_params
+
+    return simulate(load_params(config_path('eha.yaml')), duration=0.6, delay=1)
+
+
+@pytest.fixture(scope='session')
+def lockstep_bag(tmp_path_factory: pytest.TempPathFactory, offline_run: Any) -> Path:
+    """``offline_run`` written as a lockstep bag (with its params file), once per session."""
+    from eha_control.params import config_path
+    from run_bags import write_run_bag
+
+    return write_run_bag(tmp_path_factory.mktemp('bags') / 'lockstep', offline_run,
+                         params_file=config_path('eha.yaml'))
