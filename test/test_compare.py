@@ -60,9 +60,15 @@ def compare_json(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, dict, P
     return rc, json.loads(buf.getvalue()), out
 
 
+@pytest.mark.slow
 def test_json_rows_and_figures(compare_json: tuple[int, dict, Path]) -> None:
     rc, doc, out = compare_json
-    assert rc == (0 if doc['all_stable'] else 1)
+    # every controller of the table is stable on the nominal eha.yaml plant at 1 kHz (the
+    # README's table: 4.4-8.8 um RMS); before, rc == (0 if all_stable else 1) passed for a
+    # table of unstable rows too
+    assert doc['all_stable'] and all(r['stable'] and r['stable_fraction'] == 1.0
+                                     for r in doc['rows']), doc['rows']
+    assert rc == 0
     assert doc['rate_hz'] == 1000.0 and doc['delay'] == 1 and doc['seeds'] == [0, 1]
     assert len(doc['rows']) == 10
     for row in doc['rows']:
@@ -80,6 +86,7 @@ def test_json_rows_and_figures(compare_json: tuple[int, dict, Path]) -> None:
         assert Path(p).parent == out and Path(p).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_rows_share_the_seeds_of_offline_simulate(compare_json: tuple[int, dict, Path]) -> None:
     """A row's seed-1 run is exactly offline.simulate with that controller and seed."""
     _, doc, _ = compare_json
@@ -101,7 +108,7 @@ def test_markdown_table(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> N
     table = [ln for ln in text.splitlines() if ln.startswith('|')]
     assert len(table) == 2 + 5
     assert 'RMS e1 [um]' in table[0] and 'p ripple [kPa]' in table[0]
-    assert rc in (0, 1)
+    assert rc == 0  # (every row stable on the nominal plant; 1 would mean one is not)
     assert not list(tmp_path.iterdir())  # --no-plot
 
 

@@ -8,7 +8,6 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 pytest.importorskip('rosbags')
@@ -16,83 +15,15 @@ pytest.importorskip('rosbags')
 from eha_control.analysis import report  # noqa: E402
 from eha_control.bag import run_data  # noqa: E402
 from eha_control.cli.report import main as report_main  # noqa: E402
-from eha_control.bag import BagWriter, contract_qos  # noqa: E402
-from eha_control.analysis.offline import simulate  # noqa: E402
-from eha_control.params import config_path, load_params  # noqa: E402
-from eha_msgs_py import contract as C  # noqa: E402
+from eha_control.params import config_path  # noqa: E402
+from run_bags import write_run_bag  # noqa: E402
 
-JS = 'sensor_msgs/msg/JointState'
 
 
 @pytest.fixture(scope='module')
-def run():
-    params = load_params(config_path('eha.yaml'))
-    return simulate(params, duration=0.6, delay=1), params
-
-
-def _store():
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_JAZZY)
-
-
-def write_run_bag(path: Path, res, *, mode: str = 'lockstep', drop: set[int] = frozenset(),
-                  late: set[int] = frozenset(), chunk_bytes: int = 1 << 16,
-                  params_file: Path | None = None, ns: str = '',
-                  latency_ns: dict[int, int] | None = None, overrides: str = '') -> Path:
-    """Write ``res`` (an ``offline.SimResult``) as the nodes would publish it."""
-    store = _store()
-    T = store.types
-
-    def stamp(ns_: int):
-        return T['builtin_interfaces/msg/Time'](sec=ns_ // 10**9, nanosec=ns_ % 10**9)
-
-    def js(st: int, names, pos, vel=(), eff=()):
-        return store.serialize_cdr(T[JS](
-            header=T['std_msgs/msg/Header'](stamp=stamp(st), frame_id=''), name=list(names),
-            position=np.array(pos, dtype=float), velocity=np.array(vel, dtype=float),
-            effort=np.array(eff, dtype=float)), JS)
-
-    custom = {'eha.params_yaml': params_file.read_text(),
-              'eha.params_file': str(params_file)} if params_file else {}
-    if overrides:
-        custom['eha.overrides'] = overrides
-    w = BagWriter(path, chunk_bytes=chunk_bytes, custom_data=custom)
-    q = [contract_qos(True, 10, False)]
-    conns = {n: w.add_topic(f'{ns}/{n}', JS, q) for n in (
-        C.JOINT_STATES.name, C.VALVE_COMMAND.name, C.CONTROLLER_STATE.name,
-        C.APPLIED_CURRENT.name) + ((C.GROUND_TRUTH.name,) if mode != 'hardware' else ())}
-    clock = w.add_topic('/clock', 'rosgraph_msgs/msg/Clock', q) if mode == 'lockstep' else None
-    dt = 1_000_000
-    epoch = 0 if mode == 'lockstep' else 1_700_000_000 * 10**9
-    rx0 = 1_700_000_000 * 10**9 + 5 * 10**8
-    a = res.params['eha_sim']['A']
-    for k in range(len(res.t)):
-        if k in drop:
-            continue
-        st = epoch + k * dt
-        rx = rx0 + k * dt if mode == 'lockstep' else st + 50_000
-        if clock is not None:
-            w.write(clock, rx, store.serialize_cdr(T['rosgraph_msgs/msg/Clock'](
-                clock=stamp(st)), 'rosgraph_msgs/msg/Clock'))
-        y = res.y[k]
-        w.write(conns[C.JOINT_STATES.name], rx,
-                js(st, ['eha_joint'], [y[0]], [y[1]], [C.force_from_pressure(a, y[2])]))
-        if mode != 'hardware':
-            x = res.x[k]
-            w.write(conns[C.GROUND_TRUTH.name], rx + 1000, js(
-                st, [n for n, _ in C.GROUND_TRUTH_SIGNALS],
-                [x[0], x[1], x[2], res.mL[k], res.tau[k]]))
-        lat = 3 * dt if k in late else (latency_ns or {}).get(k, 200_000)
-        sig = [res.x[k][0] - res.ref[k][0], res.ref[k][0], res.mL_hat[k], res.tau_hat[k], 0.0,
-               res.u[k]]
-        w.write(conns[C.CONTROLLER_STATE.name], rx + lat,
-                js(st, [n for n, _ in C.CONTROLLER_SIGNALS], sig))
-        w.write(conns[C.VALVE_COMMAND.name], rx + lat, js(st, ['eha_joint'], [], [], [res.u[k]]))
-        w.write(conns[C.APPLIED_CURRENT.name], rx + dt, js(st, ['eha_joint'], [], [],
-                                                          [res.u_applied[k]]))
-    w.close()
-    return path
+def run(offline_run):
+    """(the shared 0.6 s offline run of conftest.py, its params)."""
+    return offline_run, offline_run.params
 
 
 def test_lockstep_bag_gives_the_offline_metrics(tmp_path: Path, run):
@@ -143,6 +74,7 @@ def test_realtime_bag_with_holes_and_late_commands(tmp_path: Path, run):
     assert m['rms_e1_m'] == pytest.approx(res.metrics['rms_e1_m'], rel=0.05)
 
 
+@pytest.mark.slow
 def test_the_runs_overrides_stored_in_the_bag_apply(tmp_path: Path, run):
     """``eha run --delay 2 --set ...`` records its overrides beside the params file; the
     report applies them: late means later than command_delay periods, limits as run."""
@@ -198,23 +130,32 @@ def test_truncated_bag_never_crashes_the_report(tmp_path: Path, run, frac: float
     bad.mkdir()
     (bad / 'bad.mcap').write_bytes(data[: int(len(data) * frac)])
     rc = report_main([str(bad), '--json'])
-    assert rc in (0, 1)
     m = json.loads((bad / 'report' / 'metrics.json').read_text())
     assert m['bag_intact'] is False
     assert m['samples_used'] <= len(res.t)
+    # the run is stable (offline): what is left of it is too, and the exit code says so;
+    # an empty remainder has nothing to judge, which is a failure (exit 1), not a pass
+    assert res.metrics['stable']
+    if m['samples_used'] > 0:
+        assert m['stable'] and rc == 0, (rc, m)
+    else:
+        assert not m['stable'] and rc == 1, (rc, m)
     if frac >= 0.3:
         assert m['samples_used'] > 0 and m['plot']
 
 
+@pytest.mark.slow
 def test_report_cli_json_and_errors(tmp_path: Path, run, capsys: pytest.CaptureFixture[str]):
     res, _ = run
     bag = write_run_bag(tmp_path / 'b', res)
-    assert report_main([str(bag), '--json', '--out', str(tmp_path / 'o')]) in (0, 1)
+    # the intact bag of a stable run: exit 0 and stable (before: rc in (0, 1))
+    assert report_main([str(bag), '--json', '--out', str(tmp_path / 'o')]) == 0
     m = json.loads(capsys.readouterr().out)
+    assert res.metrics['stable'] and m['stable']
     assert set(res.metrics) <= set(m)
     assert all(not (isinstance(v, float) and math.isnan(v)) for v in m.values())
     assert report_main([str(tmp_path / 'nope')]) == 2
-    assert report_main([str(bag)]) in (0, 1)
+    assert report_main([str(bag)]) == 0
     out = capsys.readouterr().out
     assert 'RMS e1' in out and 'figure:' in out
 

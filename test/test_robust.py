@@ -134,7 +134,11 @@ def test_main_json(capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(['--params', str(CONFIG / 'eha.yaml'), '--n', '16', '--spread', '0.05',
                '--duration', '0.5', '--seed', '4', '--json'])
     out = json.loads(capsys.readouterr().out)
-    assert rc == (0 if out['stable_fraction'] == 1.0 else 1)
+    # 16 runs within +-5 % of the nominal eha.yaml plant, whose design holds +-20 % (eha
+    # check, test_sim_targets): every one must be stable, and the exit code say so (before,
+    # rc == (0 if stable_fraction == 1.0 else 1) passed for a design that failed every run)
+    assert out['stable_fraction'] == 1.0 and not out['unstable_runs'], out
+    assert rc == 0
     assert out['runs'] == 16 and out['spread'] == 0.05 and out['draw_seed'] == 4
     r = out['rms_e1_m']
     assert 0.0 < r['best'] <= r['median'] <= r['p95'] <= r['worst'] < 1e-3

@@ -15,7 +15,9 @@ def sim(*args: str) -> dict:
     proc = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'sim', '--json', *args],
                           capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode in (0, 1), proc.stderr
-    return json.loads(proc.stdout)
+    res = json.loads(proc.stdout)
+    assert proc.returncode == (0 if res['stable'] else 1), (proc.returncode, res)
+    return res
 
 
 def check(*args: str) -> subprocess.CompletedProcess[str]:
@@ -23,6 +25,7 @@ def check(*args: str) -> subprocess.CompletedProcess[str]:
                           capture_output=True, text=True, timeout=120, check=False)
 
 
+@pytest.mark.slow
 def test_paper_mode_case1_and_observer_worth() -> None:
     on = sim(*PAPER, '--case', '1', '--noise', 'on')
     assert on['stable'] and on['rms_e1_m'] <= 2.5e-6, on
@@ -32,6 +35,7 @@ def test_paper_mode_case1_and_observer_worth() -> None:
     assert off['rms_e1_m'] >= 50 * on['rms_e1_m'], (off, on)
 
 
+@pytest.mark.slow
 def test_paper_mode_case2() -> None:
     res = sim(*PAPER, '--case', '2', '--noise', 'on')
     assert res['stable'] and res['rms_e1_m'] <= 20e-6, res
@@ -44,16 +48,35 @@ def test_1khz_design_nominal(case: int, limit: float) -> None:
     assert res['stable'] and res['rms_e1_m'] <= limit, res
 
 
+#: RMS e1 [um] of `eha sim --rate 1000 --delay 1` (config/eha.yaml, seed 0) with one plant
+#: parameter off by -20 % / +20 %, load cases 1 and 2, measured 2026-12-17 (nominal: 4.20 and
+#: 4.52 um).  The runs are seeded, so these are exact figures of today's code, not samples.
+PLANT_OFF_RMS_UM = {
+    ('alpha', 0.8): (11.94, 12.34), ('alpha', 1.2): (118.43, 118.34),
+    ('gamma', 0.8): (11.78, 11.77), ('gamma', 1.2): (10.07, 10.36),
+    ('m', 0.8): (10.96, 10.81), ('m', 1.2): (4.13, 4.49),
+}
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize('name', ['alpha', 'gamma', 'm'])
 @pytest.mark.parametrize('factor', [0.8, 1.2])
 def test_1khz_design_stable_with_plant_off_by_20_percent(name: str, factor: float) -> None:
+    """Stable, and tracking: RMS e1 within 1.5 times today's figure for that mismatch and
+    never on the current limit.  (Before, only ``stable`` was asserted, which a loop that
+    merely stays inside the stroke passes: a 10 mm sine the loop did not follow at all would
+    be ~7 mm RMS.)  The margin of 1.5 leaves room for a deliberate design change; a change
+    that costs half again the tracking error under a 20 % plant error has to update the
+    table, and say so."""
     from eha_control.core.model import EHAParams
 
     value = getattr(EHAParams(), name) * factor
-    for case in (1, 2):
+    for case, today_um in zip((1, 2), PLANT_OFF_RMS_UM[(name, factor)]):
         res = sim('--params', 'config/eha.yaml', '--rate', '1000', '--delay', '1', '--case',
                   str(case), '--set', f'eha_sim.{name}={value!r}')
         assert res['stable'], res
+        assert res['rms_e1_m'] <= 1.5 * today_um * 1e-6, (case, today_um, res)
+        assert res['saturation_s'] == 0.0, res
 
 
 def test_check_flags_paper_gains_at_1khz() -> None:
@@ -64,6 +87,7 @@ def test_check_flags_paper_gains_at_1khz() -> None:
     assert not res['stable']
 
 
+@pytest.mark.slow
 def test_check_passes_default_design() -> None:
     proc = check('config/eha.yaml', '--rate', '1000', '--delay', '1')
     assert proc.returncode == 0, proc.stdout
