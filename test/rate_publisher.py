@@ -2,7 +2,7 @@
 
     python test/rate_publisher.py --rate 1000 --duration 2.0 --topics joint_states,valve_command
 
-Waits until every topic has a subscriber (the recorder), publishes one message per topic per
+Waits until every topic has a subscriber (the recorder; ``--subscribers N``: N of them), publishes one message per topic per
 period for ``--duration`` seconds (catching up after a stall, so the count is
 ``rate * duration`` unless stopped), waits ``--linger`` seconds for reliable delivery, then
 prints one JSON line ``{"counts": {topic: n}, "first_stamp_ns": ..., "rate_hz": ...}`` and
@@ -32,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--wait', type=float, default=20.0, help='max wait for subscribers [s]')
     ap.add_argument('--linger', type=float, default=0.5)
     ap.add_argument('--forever', action='store_true', help='publish until signalled')
+    ap.add_argument('--subscribers', type=int, default=1,
+                    help='wait until every topic has this many subscribers')
     from rclpy.utilities import remove_ros_args
 
     full = sys.argv if argv is None else ['rate_publisher', *argv]
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = {node.resolve_topic_name(t.name): 0 for t in topics}
     names = [node.resolve_topic_name(t.name) for t in topics]
     deadline = time.monotonic() + args.wait
-    while not stop and any(p.get_subscription_count() == 0 for _, p in pubs):
+    while not stop and any(p.get_subscription_count() < args.subscribers for _, p in pubs):
         if time.monotonic() > deadline:
             print(json.dumps({'error': 'no subscriber', 'counts': counts}), flush=True)
             return 1

@@ -1,5 +1,8 @@
 """``eha bench --duration 1 --json``: one JSON object with every figure, sane types and
-generous bounds (timing on this shared 2-core VM is noisy: no tight asserts)."""
+bounds.  The realtime phases' bounds stay loose (timing on this shared 2-core VM is noisy;
+``test_ros_realtime`` judges the loop against a baseline).  The pure figures are judged
+against this machine's Python speed measured in the same run (``realtime_util.loop_ns``, the
+loop ``robot-class`` times), so they hold on a slow machine and fail on a slow controller."""
 
 from __future__ import annotations
 
@@ -27,7 +30,21 @@ def _num(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+#: the pure figures per ns of ``loop_ns`` (one ``s += i`` iteration), from the README's
+#: bench round (2026-12-13: controller_step 3.37 us, sim_step 6.81 us, offline realtime
+#: factor 59.5) on this VM at 37 ns per iteration (robot-class --show): 91, 184 and 2200.
+#: The bounds are 2.2x (steps) and 2.75x (factor) those: a controller step twice as slow as
+#: today's fails here, and a robot-class machine (110 ns) still passes with today's code.
+#: (Measured in this test at load average 2.8: 114, 217 and 1394.)
+STEP_PER_LOOP_NS = 200.0  #: controller_step_us <= this * loop_ns / 1000
+SIM_STEP_PER_LOOP_NS = 400.0
+OFFLINE_FACTOR_X_LOOP_NS = 800.0  #: offline_realtime_factor >= this / loop_ns
+
+
 def test_bench_json(tmp_path):
+    from realtime_util import loop_ns_fresh
+
+    speed_before = loop_ns_fresh()
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env.pop('ROS_DOMAIN_ID', None)
@@ -95,12 +112,19 @@ def test_bench_json(tmp_path):
     assert m['lockstep_nodes_only_samples_per_s'] > 100.0
     assert m['lockstep_nodes_only_samples_per_s_one_process'] > 100.0
 
-    assert 0.0 < m['controller_step_us'] < 1000.0
+    # the pure figures against the machine's speed, measured before and after the bench in
+    # fresh interpreters (the slower of the two: the bound is generous when the load
+    # changed); before, 0 < step < 1000 us and factor > 1, which nothing could fail
+    speed = max(speed_before, loop_ns_fresh())
+    print(json.dumps({'loop_ns': speed, 'controller_step_us': m['controller_step_us'],
+                      'sim_step_us': m['sim_step_us'],
+                      'offline_realtime_factor': m['offline_realtime_factor']}))
+    assert 0.0 < m['controller_step_us'] <= STEP_PER_LOOP_NS * speed / 1000.0, (m, speed)
     per = m['pure_per_process']
     assert len(per['controller_step_us']) == 5  # bench.PURE_PROCESSES
     assert m['controller_step_us'] == statistics.median(per['controller_step_us'])
-    assert 0.0 < m['sim_step_us'] < 1000.0
-    assert m['offline_realtime_factor'] > 1.0
+    assert 0.0 < m['sim_step_us'] <= SIM_STEP_PER_LOOP_NS * speed / 1000.0, (m, speed)
+    assert m['offline_realtime_factor'] >= OFFLINE_FACTOR_X_LOOP_NS / speed, (m, speed)
 
     ex = m['executors']
     for kind in ('single', 'events'):

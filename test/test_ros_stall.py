@@ -4,8 +4,12 @@ current it last wrote (as a device's output stage would: the node could not writ
 else), counts them as ``missed_samples`` and not as lost commands (a sample never published
 has no command to lose), and the loop runs on to a complete, stable run.  (Whether its
 watchdog trips once awake depends on whether the commands queued during the stall are taken
-before the first tick: not asserted.)  Real node processes in real time; the numbers are the sim's own summary and
-what it published."""
+before the first tick: not asserted.)  Real node processes in real time; the numbers are the
+sim's own summary, its /diagnostics and what it published.
+
+A loaded machine makes the loop miss samples and lose commands of its own; the stall is judged
+by what it adds: its missed samples are those stamped inside it (from what was published), and
+its lost commands what the run lost beyond the rate measured before the stall."""
 
 from __future__ import annotations
 
@@ -24,27 +28,39 @@ pytest.importorskip('rclpy')
 pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 from eha_msgs_py import contract as C  # noqa: E402
+from realtime_util import sim_diagnostics  # noqa: E402
 
 STALL_S = 0.15
+#: run length and when the stall comes: the loop's own (background) loss and misses are
+#: measured over the first BASELINE_SAMPLES and counted against the stall's
+DURATION_S = 3.5
+BASELINE_SAMPLES = 1500
+
+
+def _diag_ints(d: dict[str, str]) -> dict[str, int]:
+    return {k: int(d[k]) for k in ('lost_commands', 'missed_samples', 'last_sample')}
 
 
 def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
-    # two samples of command delay: the loop itself loses (almost) nothing here, so what the
-    # summary counts is the stall
+    # two samples of command delay: the loop itself loses little here; what it loses and
+    # misses anyway (a loaded machine) is measured before the stall and subtracted
     values = params_with(STABLE_SETS + ('eha_sim.command_delay=2',
                                         'eha_controller.delay_comp=2'))
     pf = write_params(tmp_path / 'p.yaml', values)
     summary = tmp_path / 'summary.json'
-    sim_args = ['-p', 'duration:=2.5', '-p', 'wait_for_subscribers:=1',
+    sim_args = ['-p', f'duration:={DURATION_S}', '-p', 'wait_for_subscribers:=1',
                 '-p', f'summary_file:={summary}']
-    with Listener(domain, [C.GROUND_TRUTH, C.APPLIED_CURRENT]) as lis:
+    with Listener(domain, [C.GROUND_TRUTH, C.APPLIED_CURRENT, C.DIAGNOSTICS]) as lis:
         procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=False,
                             extra={'eha_sim': sim_args})
         try:
-            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 800, timeout=60.0)
+            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= BASELINE_SAMPLES,
+                           timeout=60.0)
             probe = lis.node.create_publisher(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
                                               C.VALVE_COMMAND.qos())
             sim = procs['eha_sim'].proc
+            before = sim_diagnostics(lis.get(C.DIAGNOSTICS.name))  # (1 Hz, cumulative)
+            t_stop = time.time_ns()
             os.kill(sim.pid, signal.SIGSTOP)
             time.sleep(0.02)  # (what the sim published before it stopped has arrived)
             # a command for the newest sample, sent while the sim sleeps: once it is awake
@@ -54,6 +70,7 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
             probe.publish(C.make_command(newest, 'eha_joint', 0.0))
             time.sleep(STALL_S - 0.02)
             os.kill(sim.pid, signal.SIGCONT)
+            t_cont = time.time_ns()
             end = time.monotonic() + 30.0
             while time.monotonic() < end and not summary.exists():
                 time.sleep(0.1)
@@ -64,26 +81,50 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
             codes = stop_all(procs)
     assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
     s = json.loads(summary.read_text())
-    assert s['done'] and s['missed_samples'] >= 0.6 * STALL_S * 1000, s
+    assert s['done'], s
     # the probe (and whatever the controller sent meanwhile) was refused as stale by the
     # clock, though its sample was the newest published one when the sim woke up
     assert s['rejected_stale'] >= 1, s
-    # before the fix every missed sample was also a "lost command"
-    assert s['lost_commands'] < 0.25 * s['missed_samples'], s
     # the published samples are the planned ones minus the missed ones
-    assert s['samples'] == 2501 - s['missed_samples'], s
+    planned = round(DURATION_S * values['eha_sim']['rate_hz']) + 1
+    assert s['samples'] == planned - s['missed_samples'], s
     x1 = [m.position[0] for m in truth]
     assert max(abs(v) for v in x1) < 0.05, 'the loop stayed within the stroke'
-    # the missed intervals (applied_current published, joint_states not) held the current
-    # written just before them
+
+    # the missed intervals (applied_current published, joint_states not), and those of the
+    # stall: stamped between the SIGSTOP and the SIGCONT (+ one period of slack each side)
     dt_ns = round(1e9 / values['eha_sim']['rate_hz'])
     published = {C.time_to_ns(m.header.stamp) for m in truth}
     amps = {C.time_to_ns(m.header.stamp): m.effort[0] for m in applied}
     t0 = min(amps)
     missed = {t for t in amps if t not in published and t > t0}
-    assert len(missed) >= 0.6 * STALL_S * 1000, (len(missed), s['missed_samples'])
+    in_stall = {t for t in missed if t_stop - dt_ns <= t <= t_cont + dt_ns}
+    # a 150 ms stall is ~150 missed samples of its own (before: the summary's total, which
+    # counted the loop's background misses for the stall)
+    assert len(in_stall) >= 0.6 * STALL_S * 1000, (len(in_stall), len(missed), s)
+    assert len(missed) <= s['missed_samples'], (len(missed), s)  # (all reached the listener)
+    # they held the current written just before them
     for start in sorted(t for t in missed if t - dt_ns not in missed):
-        before, t = amps[start - dt_ns], start
+        before_amps, t = amps[start - dt_ns], start
         while t in missed:
-            assert amps[t] == before, (start, t, before, amps[t])
+            assert amps[t] == before_amps, (start, t, before_amps, amps[t])
             t += dt_ns
+
+    # lost commands: before the fix every missed sample was also one.  The loop's own loss
+    # (a loaded machine) is measured up to the last /diagnostics before the stall and its
+    # rate is counted against the stall; what is left over must be a small fraction of the
+    # stall's missed samples, beyond one second's worst background loss
+    assert before, 'no /diagnostics from the sim before the stall'
+    base = [_diag_ints(d) for d in before if int(d.get('last_sample', -1)) > 0]
+    assert base, before
+    b = base[-1]
+    rate_lost = b['lost_commands'] / b['last_sample']
+    rest = s['last_sample'] - b['last_sample']
+    stall_lost = (s['lost_commands'] - b['lost_commands']) - rate_lost * rest
+    steps = [q['lost_commands'] - p['lost_commands'] for p, q in zip(base, base[1:])]
+    burst = max([b['lost_commands'] if len(base) == 1 else 0, *steps])
+    print(json.dumps({'missed_in_stall': len(in_stall), 'missed_total': s['missed_samples'],
+                      'lost_total': s['lost_commands'], 'lost_before_stall': b['lost_commands'],
+                      'baseline_samples': b['last_sample'], 'stall_lost': stall_lost,
+                      'background_burst_per_s': burst}))
+    assert stall_lost <= 0.25 * len(in_stall) + burst, (stall_lost, len(in_stall), burst, s)

@@ -111,7 +111,8 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     if plant_frozen:
         assert summary['missed_samples'] >= 20, summary
 
-    m = _bag_messages(bag, [C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name, C.GROUND_TRUTH.name])
+    m = _bag_messages(bag, [C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name, C.GROUND_TRUTH.name,
+                            C.JOINT_STATES.name])
     cmds = m[C.VALVE_COMMAND.name]
     applied = sorted((C.time_to_ns(a.header.stamp), a.effort[0])
                      for _, a in m[C.APPLIED_CURRENT.name])
@@ -151,11 +152,32 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     if plant_frozen:  # latched (above); the trip latency depends on which came first
         assert held_s > 1.0 and drift < 1e-3, (held_s, drift)
         return
-    # at the plant (steady clock): the timeout, plus up to one tick, plus however late that
-    # tick ran (a VM stall of the plant process itself shows up here, not as an early trip)
-    assert sim_latency is not None and 0.005 <= sim_latency
-    assert sim_latency <= 0.0065 + summary['max_tick_lateness_s'] + 0.004, summary
-    # (a plant tick late by a stall also takes the last command late: its lateness is slack)
-    assert latency_s < 0.006 + 0.004 + summary['max_tick_lateness_s'], (latency_s, summary)
+    # How late the plant ran, seen from outside: the recorder's receipt of each joint_states
+    # minus its stamp (the sample's planned time) is the tick's lateness plus the delivery
+    # (so it errs on the generous side), from the bag, not from the code under test.
+    # (Before, the bounds added the sim's own max_tick_lateness_s over the whole run: a
+    # stall anywhere, or a wrong figure, widened them.)
+    states = {C.time_to_ns(js.header.stamp): log for log, js in m[C.JOINT_STATES.name]}
+    assert t_zero in states, 'the trip sample is in the bag'
+    trip_late = (states[t_zero] - t_zero) * 1e-9
+    near_last = [(log - st) * 1e-9 for st, log in states.items()
+                 if abs(log - last_log) <= 10_000_000]
+    cmd_late = max(near_last, default=0.0)
+    from eha_control.params.node_local import PLANT_EXTRAS
+
+    timeout_s = values['eha_sim'].get('command_timeout', next(
+        e.default for e in PLANT_EXTRAS if e.name == 'command_timeout'))
+    dt = 1.0 / values['eha_sim']['rate_hz']
+    print(json.dumps({'trip_tick_late_s': trip_late, 'plant_late_near_last_command_s': cmd_late,
+                      'command_timeout_s': timeout_s}))
+    # at the plant (steady clock): the trip comes at the first tick after the timeout, so at
+    # most the timeout + one period + that tick's own lateness after the last receipt, + 1 ms
+    # for the work the tick does before it checks (publishing the sample)
+    assert sim_latency is not None and timeout_s <= sim_latency, summary
+    assert sim_latency <= timeout_s + dt + trip_late + 0.001, (sim_latency, trip_late, summary)
+    # from the bag: t_zero is the trip sample's planned time, so the tick's lateness cancels;
+    # what remains is how much later than the recorder the plant took the last command (it
+    # was busy then: its lateness near that command bounds it)
+    assert latency_s <= timeout_s + dt + cmd_late + 0.001, (latency_s, cmd_late, summary)
     assert held_s > 1.0
     assert drift < 1e-3, drift  # valve closed: the oil column holds the load (leakage only)
