@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -133,6 +134,44 @@ def test_bench_json(tmp_path):
     assert ex['cpu_ratio_single_over_events'] > 0.0
     assert set(m['targets']) >= {'realtime_0_lost', 'controller_step_le_3us'}
     assert m['bench_wall_s'] < 150.0
+    # every key docs/performance.md explains is in the output (the doc's figures name them)
+    missing = [k for k in documented_keys() if k not in _keys(m)]
+    assert not missing, f'docs/performance.md names keys eha bench does not print: {missing}'
+
+
+def _keys(obj: object) -> set[str]:
+    """Every key at any depth of a JSON object."""
+    out: set[str] = set()
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            out.add(k)
+            out |= _keys(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            out |= _keys(v)
+    return out
+
+
+def documented_keys() -> list[str]:
+    """The keys in the first column of docs/performance.md's "What it measures" table
+    (``a.*`` is the phase ``a``; ``..._x`` is the previous key + ``_x``)."""
+    text = (REPO / 'docs' / 'performance.md').read_text(encoding='utf-8')
+    table = text.split('| key | how |', 1)[1].split('\n\n', 1)[0]
+    out: list[str] = []
+    for row in table.strip().splitlines()[1:]:
+        for name in re.findall(r'`([^`]+)`', row.split('|')[1]):
+            name = name.removesuffix('.*')
+            if name.startswith('..._') and out:
+                name = out[-1] + name[3:]
+            out.append(name)
+    assert len(out) > 20, out
+    return out
+
+
+def test_the_documented_keys_are_read() -> None:
+    keys = documented_keys()
+    assert {'machine', 'realtime', 'realtime_delay2_fifo', 'controller_step_us',
+            'lockstep_samples_per_s_one_process', 'executors', 'targets'} <= set(keys)
 
 
 def test_pure_figures_are_medians_over_fresh_processes():

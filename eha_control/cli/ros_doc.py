@@ -1,4 +1,4 @@
-"""Writes ``docs/ros_api.md`` (the README's "ROS API" section) from the code that defines it:
+"""Writes ``docs/ros_api.md`` from the code that defines it:
 the topic table from ``eha_msgs_py.contract.markdown_table()``, the parameters from
 ``eha_control.params.SCHEMA`` and the nodes' own extras.  ``python -m eha_control.cli.ros_doc``
 prints it; ``test/test_ros_doc.py`` fails when the committed file is stale.
@@ -9,7 +9,6 @@ Pure: imports the message modules (for the contract) but not rclpy.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 from eha_control import params as P
 from eha_msgs_py import contract as C
@@ -38,7 +37,7 @@ _OTHER_NODES = (
      'for it.  Its section in the params file is `eha_driver` (the `eha_sim` names that apply '
      'to a plant: `rate_hz`, `joint_name`, `A`, `i_max` and the safety limits)'),
     ('eha_recorder', 'eha_recorder_node', 'eha_control.ros.recorder_node',
-     'records every contract topic to a rosbag2/MCAP bag (see "Recording and reports")'),
+     'records every contract topic to a rosbag2/MCAP bag (see [recording.md](recording.md))'),
 )
 
 
@@ -179,7 +178,7 @@ def render() -> str:
         'the controller (SCHED_FIFO; realtime mode only); `--delay N` sets '
         '`eha_sim.command_delay` and `eha_controller.delay_comp` to N.  On a small or shared '
         'machine `--delay 2 --realtime-priority 50` is the loop that loses (almost) no '
-        'commands (README, Performance).  Exit code 0: run complete, every '
+        'commands ([performance.md](performance.md)).  Exit code 0: run complete, every '
         'node exited 0; 1: a node failed or the run did not complete; 2: bad parameters; 130: '
         'interrupted.',
         '',
@@ -214,18 +213,5 @@ def render() -> str:
     return '\n'.join(out)
 
 
-def update_readme(path: Path) -> None:
-    """Replace the README's block between the ros_api markers with the generated section."""
-    begin, end = '<!-- ros_api:begin -->\n', '<!-- ros_api:end -->'
-    text = path.read_text(encoding='utf-8')
-    head, rest = text.split(begin, 1)
-    tail = rest.split(end, 1)[1]
-    body = render().split('\n', 1)[1].strip()
-    path.write_text(f'{head}{begin}{body}\n{end}{tail}', encoding='utf-8')
-
-
 if __name__ == '__main__':  # pragma: no cover
-    if sys.argv[1:] == ['--readme']:
-        update_readme(Path(__file__).resolve().parent.parent / 'README.md')
-    else:
-        sys.stdout.write(render())
+    sys.stdout.write(render())
