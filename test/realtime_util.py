@@ -55,17 +55,18 @@ def free_cores(probe: dict[str, Any]) -> float:
     return min(probe['cap_cores'], probe['cores'] - probe['others_cores'])
 
 
-def machine_can_run_the_loop(probe: dict[str, Any]) -> tuple[bool, str]:
-    """(True, '') when the machine left the loop the CPU it needs during the run; else
-    (False, why): then a realtime test judges only what does not depend on the CPU (the
-    grid, the accounting, a complete run) and warns (``RealtimeNotJudged``)."""
+def machine_can_run_the_loop(probe: dict[str, Any], need: float = LOOP_CORES + HEADROOM
+                             ) -> tuple[bool, str]:
+    """(True, '') when the machine left the test ``need`` cores during the run (default: the
+    loop's timing is judged); else (False, why): then a realtime test judges only what does
+    not depend on the CPU (the grid, the accounting, a complete run) and warns
+    (``RealtimeNotJudged``)."""
     free = free_cores(probe)
-    if free >= LOOP_CORES + HEADROOM:
+    if free >= need:
         return True, ''
     return False, (f'the machine left {free:.2f} cores (quota {probe["cap_cores"]:.2f}, '
-                   f'other processes {probe["others_cores"]:.2f} of {probe["cores"]:.0f}); the '
-                   f'1 kHz loop needs {LOOP_CORES:g} + {HEADROOM:g}: its rate and tracking are '
-                   'not judged in this run')
+                   f'other processes {probe["others_cores"]:.2f} of {probe["cores"]:.0f}); this '
+                   f'test needs {need:g}: its timing bounds are not judged in this run')
 
 
 class RealtimeNotJudged(UserWarning):
@@ -123,6 +124,24 @@ def cpu_cap_cores() -> float:
     return ncpu
 
 
+class CpuWindow:
+    """The CPU of the machine between ``__init__`` and ``result()``: all of it, this test's
+    process tree's (the loop's processes are its children), the rest (other people's work)
+    and this cgroup's quota, in cores."""
+
+    def __init__(self) -> None:
+        self.t0, (self.busy0, _) = time.monotonic(), _busy_ticks()
+        self.ours0 = _tree_ticks(os.getpid())
+
+    def result(self) -> dict[str, float]:
+        t1, (busy1, _) = time.monotonic(), _busy_ticks()
+        ours1 = _tree_ticks(os.getpid())
+        hz, dt = os.sysconf('SC_CLK_TCK'), max(1e-3, t1 - self.t0)
+        busy, ours = (busy1 - self.busy0) / hz / dt, (ours1 - self.ours0) / hz / dt
+        return {'cores': float(os.cpu_count() or 1), 'cap_cores': cpu_cap_cores(),
+                'busy_cores': busy, 'ours_cores': ours, 'others_cores': max(0.0, busy - ours)}
+
+
 def start_probe(duration_s: float, rate_hz: float = 1000.0) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, str(HERE / 'grid_probe.py'), '--duration',
                              str(duration_s), '--rate', str(rate_hz)],
@@ -165,19 +184,9 @@ def run_with_probe(cmd: list[str], *, env: dict[str, str], cwd: Path, duration_s
             times = re.findall(r't = +([0-9.]+) s', ''.join(err))
             t_loop = float(times[-1]) if times else 0.0
             probe = start_probe(max(1.0, duration_s - t_loop - 0.2))
-            t0, (busy0, _) = time.monotonic(), _busy_ticks()
-            ours0 = _tree_ticks(os.getpid())
+            window = CpuWindow()  # (this test's own tree: the loop, the probe, eha run, pytest)
             probe_out = probe_result(probe, timeout)
-            t1, (busy1, _) = time.monotonic(), _busy_ticks()
-            ours1 = _tree_ticks(os.getpid())
-            hz = os.sysconf('SC_CLK_TCK')
-            # (this test's own tree: the loop's processes, the probe, eha run, pytest)
-            probe_out.update(
-                cores=float(os.cpu_count() or 1), cap_cores=cpu_cap_cores(),
-                busy_cores=(busy1 - busy0) / hz / (t1 - t0),
-                ours_cores=(ours1 - ours0) / hz / (t1 - t0))
-            probe_out['others_cores'] = max(0.0, probe_out['busy_cores']
-                                            - probe_out['ours_cores'])
+            probe_out.update(window.result())
         assert proc.stdout is not None
         out = proc.stdout.read()
         rc = proc.wait(max(1.0, timeout - (time.monotonic() - t_start)))

@@ -17,6 +17,7 @@ import json
 import os
 import signal
 import time
+import warnings
 
 import pytest
 
@@ -28,6 +29,7 @@ pytest.importorskip('rclpy')
 pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 from eha_msgs_py import contract as C  # noqa: E402
+from realtime_util import CpuWindow, RealtimeNotJudged, machine_can_run_the_loop  # noqa: E402
 from realtime_util import sim_diagnostics  # noqa: E402
 
 STALL_S = 0.15
@@ -56,6 +58,7 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
         try:
             lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= BASELINE_SAMPLES,
                            timeout=60.0)
+            window = CpuWindow()
             probe = lis.node.create_publisher(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
                                               C.VALVE_COMMAND.qos())
             sim = procs['eha_sim'].proc
@@ -77,6 +80,7 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
             time.sleep(0.3)
             truth = list(lis.messages.get(C.GROUND_TRUTH.name, []))
             applied = list(lis.messages.get(C.APPLIED_CURRENT.name, []))
+            cpu = window.result()
         finally:
             codes = stop_all(procs)
     assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
@@ -90,6 +94,14 @@ def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
     assert s['samples'] == planned - s['missed_samples'], s
     x1 = [m.position[0] for m in truth]
     assert max(abs(v) for v in x1) < 0.05, 'the loop stayed within the stroke'
+    # what follows reads the stall from what the listener (this process) received: it needs
+    # a machine that runs the loop at all, the three nodes and the listener, ~1 core
+    # (robot-class at 0.69 cores missed 77 % of the run, and the listener fell behind its
+    # writers' history); the accounting above holds anyway
+    ok, why = machine_can_run_the_loop(cpu, need=1.0)
+    if not ok:
+        warnings.warn(RealtimeNotJudged(why), stacklevel=1)
+        return
 
     # the missed intervals (applied_current published, joint_states not), and those of the
     # stall: stamped between the SIGSTOP and the SIGCONT (+ one period of slack each side)
