@@ -152,32 +152,41 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     if plant_frozen:  # latched (above); the trip latency depends on which came first
         assert held_s > 1.0 and drift < 1e-3, (held_s, drift)
         return
-    # How late the plant ran, seen from outside: the recorder's receipt of each joint_states
-    # minus its stamp (the sample's planned time) is the tick's lateness plus the delivery
-    # (so it errs on the generous side), from the bag, not from the code under test.
-    # (Before, the bounds added the sim's own max_tick_lateness_s over the whole run: a
-    # stall anywhere, or a wrong figure, widened them.)
-    states = {C.time_to_ns(js.header.stamp): log for log, js in m[C.JOINT_STATES.name]}
-    assert t_zero in states, 'the trip sample is in the bag'
-    trip_late = (states[t_zero] - t_zero) * 1e-9
-    near_last = [(log - st) * 1e-9 for st, log in states.items()
-                 if abs(log - last_log) <= 10_000_000]
-    cmd_late = max(near_last, default=0.0)
+    # How the plant ran, seen from outside: the recorder's receipt of each joint_states the
+    # plant published, from the bag, not from the code under test.  (Before, the bounds
+    # added the sim's own max_tick_lateness_s over the whole run: a stall anywhere, or a
+    # wrong figure, widened them.)  The trip comes at the first tick after the timeout, so
+    # at most the timeout + the time since the tick before it after the last receipt; that
+    # time is the gap between the receipts of the samples the two ticks published (one
+    # period, or the length of a stall of the plant process: after one the plant publishes
+    # the sample due now, so its own lateness shows as a gap, not in the stamp).
+    states = sorted((C.time_to_ns(js.header.stamp), log) for log, js in m[C.JOINT_STATES.name])
+    stamps = [st for st, _ in states]
+    assert t_zero in stamps, 'the trip sample is in the bag'
+    i_trip = stamps.index(t_zero)
+    gap_trip = max(states[i_trip][1] - states[i_trip - 1][1],  # (receipts: a late tick)
+                   t_zero - stamps[i_trip - 1]) * 1e-9  # (stamps: samples it skipped)
+    # around the last command: how late the plant was (receipt minus stamp), and the longest
+    # it went without publishing, from 10 ms before that command to the trip
+    window = [(st, log) for st, log in states[:i_trip + 1] if log >= last_log - 10_000_000]
+    cmd_late = max(((log - st) * 1e-9 for st, log in window), default=0.0)
+    gaps = [(b[1] - a[1]) * 1e-9 for a, b in zip(window, window[1:])]
     from eha_control.params.node_local import PLANT_EXTRAS
 
     timeout_s = values['eha_sim'].get('command_timeout', next(
         e.default for e in PLANT_EXTRAS if e.name == 'command_timeout'))
     dt = 1.0 / values['eha_sim']['rate_hz']
-    print(json.dumps({'trip_tick_late_s': trip_late, 'plant_late_near_last_command_s': cmd_late,
+    print(json.dumps({'gap_before_trip_s': gap_trip, 'plant_late_near_last_command_s': cmd_late,
+                      'longest_gap_near_last_command_s': max(gaps, default=0.0),
                       'command_timeout_s': timeout_s}))
-    # at the plant (steady clock): the trip comes at the first tick after the timeout, so at
-    # most the timeout + one period + that tick's own lateness after the last receipt, + 1 ms
-    # for the work the tick does before it checks (publishing the sample)
+    # at the plant (steady clock), + 1 ms for the two receipts' jitter and the tick's work
+    # before its check
     assert sim_latency is not None and timeout_s <= sim_latency, summary
-    assert sim_latency <= timeout_s + dt + trip_late + 0.001, (sim_latency, trip_late, summary)
-    # from the bag: t_zero is the trip sample's planned time, so the tick's lateness cancels;
-    # what remains is how much later than the recorder the plant took the last command (it
-    # was busy then: its lateness near that command bounds it)
-    assert latency_s <= timeout_s + dt + cmd_late + 0.001, (latency_s, cmd_late, summary)
+    assert sim_latency <= timeout_s + gap_trip + 0.001, (sim_latency, gap_trip, summary)
+    # from the bag: t_zero is the trip sample's planned time, so the trip tick's lateness
+    # cancels; what remains is how much later than the recorder the plant took the last
+    # command, bounded by how late it was and how long it stalled around then
+    assert latency_s <= timeout_s + max([dt, *gaps]) + cmd_late + 0.001, (
+        latency_s, cmd_late, gaps and max(gaps), summary)
     assert held_s > 1.0
     assert drift < 1e-3, drift  # valve closed: the oil column holds the load (leakage only)
