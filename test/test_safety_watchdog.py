@@ -152,20 +152,22 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     if plant_frozen:  # latched (above); the trip latency depends on which came first
         assert held_s > 1.0 and drift < 1e-3, (held_s, drift)
         return
-    # How the plant ran, seen from outside: the recorder's receipt of each joint_states the
-    # plant published, from the bag, not from the code under test.  (Before, the bounds
-    # added the sim's own max_tick_lateness_s over the whole run: a stall anywhere, or a
-    # wrong figure, widened them.)  The trip comes at the first tick after the timeout, so
-    # at most the timeout + the time since the tick before it after the last receipt; that
-    # time is the gap between the receipts of the samples the two ticks published (one
-    # period, or the length of a stall of the plant process: after one the plant publishes
-    # the sample due now, so its own lateness shows as a gap, not in the stamp).
+    # How the plant ran, seen from outside: the recorder's receipts of what the plant
+    # published, from the bag, not from the code under test.  (Before, the bounds added the
+    # sim's own max_tick_lateness_s over the whole run: a stall anywhere, or a wrong figure,
+    # widened them.)  The trip comes at the first tick after the timeout, so at most the
+    # timeout + the time since the tick before it after the last receipt.  A tick publishes
+    # applied_current right after its check, so that time is the gap between the receipts of
+    # the applied_current of the trip sample and of the sample the tick before published
+    # (one period, or the length of a stall of the plant process, even one between its
+    # publishing joint_states and its check).
     states = sorted((C.time_to_ns(js.header.stamp), log) for log, js in m[C.JOINT_STATES.name])
     stamps = [st for st, _ in states]
     assert t_zero in stamps, 'the trip sample is in the bag'
     i_trip = stamps.index(t_zero)
-    gap_trip = max(states[i_trip][1] - states[i_trip - 1][1],  # (receipts: a late tick)
-                   t_zero - stamps[i_trip - 1]) * 1e-9  # (stamps: samples it skipped)
+    applied_rx = {C.time_to_ns(a.header.stamp): log for log, a in m[C.APPLIED_CURRENT.name]}
+    prev = stamps[i_trip - 1]
+    gap_trip = max(applied_rx[t_zero] - applied_rx[prev], t_zero - prev) * 1e-9
     # around the last command: how late the plant was (receipt minus stamp), and the longest
     # it went without publishing, from 10 ms before that command to the trip
     window = [(st, log) for st, log in states[:i_trip + 1] if log >= last_log - 10_000_000]
