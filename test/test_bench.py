@@ -1,10 +1,14 @@
 """``eha bench --duration 1 --json``: one JSON object with every figure, sane types and
-generous bounds (timing on this shared 2-core VM is noisy: no tight asserts)."""
+bounds.  The realtime phases' bounds stay loose (timing on this shared 2-core VM is noisy;
+``test_ros_realtime`` judges the loop against a baseline).  The pure figures are judged
+against this machine's Python speed measured in the same run (``realtime_util.loop_ns``, the
+loop ``robot-class`` times), so they hold on a slow machine and fail on a slow controller."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -13,6 +17,8 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip('rclpy')
+
+pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
 REALTIME_KEYS = ('loop_rate_hz', 'period_p50_us', 'period_p99_us', 'period_max_us',
@@ -25,7 +31,21 @@ def _num(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+#: the pure figures per ns of ``loop_ns`` (one ``s += i`` iteration), from the README's
+#: bench round (2026-12-13: controller_step 3.37 us, sim_step 6.81 us, offline realtime
+#: factor 59.5) on this VM at 37 ns per iteration (robot-class --show): 91, 184 and 2200.
+#: The bounds are 2.2x (steps) and 2.75x (factor) those: a controller step twice as slow as
+#: today's fails here, and a robot-class machine (110 ns) still passes with today's code.
+#: (Measured in this test at load average 2.8: 114, 217 and 1394.)
+STEP_PER_LOOP_NS = 200.0  #: controller_step_us <= this * loop_ns / 1000
+SIM_STEP_PER_LOOP_NS = 400.0
+OFFLINE_FACTOR_X_LOOP_NS = 800.0  #: offline_realtime_factor >= this / loop_ns
+
+
 def test_bench_json(tmp_path):
+    from realtime_util import loop_ns_fresh
+
+    speed_before = loop_ns_fresh()
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env.pop('ROS_DOMAIN_ID', None)
@@ -93,12 +113,19 @@ def test_bench_json(tmp_path):
     assert m['lockstep_nodes_only_samples_per_s'] > 100.0
     assert m['lockstep_nodes_only_samples_per_s_one_process'] > 100.0
 
-    assert 0.0 < m['controller_step_us'] < 1000.0
+    # the pure figures against the machine's speed, measured before and after the bench in
+    # fresh interpreters (the slower of the two: the bound is generous when the load
+    # changed); before, 0 < step < 1000 us and factor > 1, which nothing could fail
+    speed = max(speed_before, loop_ns_fresh())
+    print(json.dumps({'loop_ns': speed, 'controller_step_us': m['controller_step_us'],
+                      'sim_step_us': m['sim_step_us'],
+                      'offline_realtime_factor': m['offline_realtime_factor']}))
+    assert 0.0 < m['controller_step_us'] <= STEP_PER_LOOP_NS * speed / 1000.0, (m, speed)
     per = m['pure_per_process']
     assert len(per['controller_step_us']) == 5  # bench.PURE_PROCESSES
     assert m['controller_step_us'] == statistics.median(per['controller_step_us'])
-    assert 0.0 < m['sim_step_us'] < 1000.0
-    assert m['offline_realtime_factor'] > 1.0
+    assert 0.0 < m['sim_step_us'] <= SIM_STEP_PER_LOOP_NS * speed / 1000.0, (m, speed)
+    assert m['offline_realtime_factor'] >= OFFLINE_FACTOR_X_LOOP_NS / speed, (m, speed)
 
     ex = m['executors']
     for kind in ('single', 'events'):
@@ -107,6 +134,44 @@ def test_bench_json(tmp_path):
     assert ex['cpu_ratio_single_over_events'] > 0.0
     assert set(m['targets']) >= {'realtime_0_lost', 'controller_step_le_3us'}
     assert m['bench_wall_s'] < 150.0
+    # every key docs/performance.md explains is in the output (the doc's figures name them)
+    missing = [k for k in documented_keys() if k not in _keys(m)]
+    assert not missing, f'docs/performance.md names keys eha bench does not print: {missing}'
+
+
+def _keys(obj: object) -> set[str]:
+    """Every key at any depth of a JSON object."""
+    out: set[str] = set()
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            out.add(k)
+            out |= _keys(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            out |= _keys(v)
+    return out
+
+
+def documented_keys() -> list[str]:
+    """The keys in the first column of docs/performance.md's "What it measures" table
+    (``a.*`` is the phase ``a``; ``..._x`` is the previous key + ``_x``)."""
+    text = (REPO / 'docs' / 'performance.md').read_text(encoding='utf-8')
+    table = text.split('| key | how |', 1)[1].split('\n\n', 1)[0]
+    out: list[str] = []
+    for row in table.strip().splitlines()[1:]:
+        for name in re.findall(r'`([^`]+)`', row.split('|')[1]):
+            name = name.removesuffix('.*')
+            if name.startswith('..._') and out:
+                name = out[-1] + name[3:]
+            out.append(name)
+    assert len(out) > 20, out
+    return out
+
+
+def test_the_documented_keys_are_read() -> None:
+    keys = documented_keys()
+    assert {'machine', 'realtime', 'realtime_delay2_fifo', 'controller_step_us',
+            'lockstep_samples_per_s_one_process', 'executors', 'targets'} <= set(keys)
 
 
 def test_pure_figures_are_medians_over_fresh_processes():

@@ -25,6 +25,8 @@ from safety_util import REPO, STABLE_SETS, children, env, params_with, write_par
 
 pytest.importorskip('rclpy')
 
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
+
 from eha_msgs_py import contract as C  # noqa: E402
 
 DOMAIN = 51
@@ -109,7 +111,8 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     if plant_frozen:
         assert summary['missed_samples'] >= 20, summary
 
-    m = _bag_messages(bag, [C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name, C.GROUND_TRUTH.name])
+    m = _bag_messages(bag, [C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name, C.GROUND_TRUTH.name,
+                            C.JOINT_STATES.name])
     cmds = m[C.VALVE_COMMAND.name]
     applied = sorted((C.time_to_ns(a.header.stamp), a.effort[0])
                      for _, a in m[C.APPLIED_CURRENT.name])
@@ -149,11 +152,43 @@ def test_sigkill_controller_watchdog_zero_current_from_bag(tmp_path, plant_froze
     if plant_frozen:  # latched (above); the trip latency depends on which came first
         assert held_s > 1.0 and drift < 1e-3, (held_s, drift)
         return
-    # at the plant (steady clock): the timeout, plus up to one tick, plus however late that
-    # tick ran (a VM stall of the plant process itself shows up here, not as an early trip)
-    assert sim_latency is not None and 0.005 <= sim_latency
-    assert sim_latency <= 0.0065 + summary['max_tick_lateness_s'] + 0.004, summary
-    # (a plant tick late by a stall also takes the last command late: its lateness is slack)
-    assert latency_s < 0.006 + 0.004 + summary['max_tick_lateness_s'], (latency_s, summary)
+    # How the plant ran, seen from outside: the recorder's receipts of what the plant
+    # published, from the bag, not from the code under test.  (Before, the bounds added the
+    # sim's own max_tick_lateness_s over the whole run: a stall anywhere, or a wrong figure,
+    # widened them.)  The trip comes at the first tick after the timeout, so at most the
+    # timeout + the time since the tick before it after the last receipt.  A tick publishes
+    # applied_current right after its check, so that time is the gap between the receipts of
+    # the applied_current of the trip sample and of the sample the tick before published
+    # (one period, or the length of a stall of the plant process, even one between its
+    # publishing joint_states and its check).
+    states = sorted((C.time_to_ns(js.header.stamp), log) for log, js in m[C.JOINT_STATES.name])
+    stamps = [st for st, _ in states]
+    assert t_zero in stamps, 'the trip sample is in the bag'
+    i_trip = stamps.index(t_zero)
+    applied_rx = {C.time_to_ns(a.header.stamp): log for log, a in m[C.APPLIED_CURRENT.name]}
+    prev = stamps[i_trip - 1]
+    gap_trip = max(applied_rx[t_zero] - applied_rx[prev], t_zero - prev) * 1e-9
+    # around the last command: how late the plant was (receipt minus stamp), and the longest
+    # it went without publishing, from 10 ms before that command to the trip
+    window = [(st, log) for st, log in states[:i_trip + 1] if log >= last_log - 10_000_000]
+    cmd_late = max(((log - st) * 1e-9 for st, log in window), default=0.0)
+    gaps = [(b[1] - a[1]) * 1e-9 for a, b in zip(window, window[1:])]
+    from eha_control.params.node_local import PLANT_EXTRAS
+
+    timeout_s = values['eha_sim'].get('command_timeout', next(
+        e.default for e in PLANT_EXTRAS if e.name == 'command_timeout'))
+    dt = 1.0 / values['eha_sim']['rate_hz']
+    print(json.dumps({'gap_before_trip_s': gap_trip, 'plant_late_near_last_command_s': cmd_late,
+                      'longest_gap_near_last_command_s': max(gaps, default=0.0),
+                      'command_timeout_s': timeout_s}))
+    # at the plant (steady clock), + 1 ms for the two receipts' jitter and the tick's work
+    # before its check
+    assert sim_latency is not None and timeout_s <= sim_latency, summary
+    assert sim_latency <= timeout_s + gap_trip + 0.001, (sim_latency, gap_trip, summary)
+    # from the bag: t_zero is the trip sample's planned time, so the trip tick's lateness
+    # cancels; what remains is how much later than the recorder the plant took the last
+    # command, bounded by how late it was and how long it stalled around then
+    assert latency_s <= timeout_s + max([dt, *gaps]) + cmd_late + 0.001, (
+        latency_s, cmd_late, gaps and max(gaps), summary)
     assert held_s > 1.0
     assert drift < 1e-3, drift  # valve closed: the oil column holds the load (leakage only)
