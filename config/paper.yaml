@@ -36,6 +36,8 @@ eha_sim:
     max_step: 1.0e-4    # s
     i_max: 0.05         # A
     command_delay: 1    # samples (the nodes; `eha sim --delay` sets the offline delay)
+    samples_per_message: 1
+    stroke: 0.05        # m, end stops
 
 eha_controller:
   ros__parameters:
@@ -64,6 +66,7 @@ eha_controller:
     mL_init: 0.0
     sign_mode: previous
     delay_comp: 0
+    horizon: 1
     lead_s: 0.0
     i_max: 0.05
     flow_adapt: false   # the paper has no valve-flow gain estimate

@@ -32,13 +32,12 @@ from eha_control.params import config_path, load_params
 
 def _law(p: EHAParams, gain: tuple[float, float, float], dt: float, x: tuple[float, ...],
          ref: tuple[float, float, float, float], mL_hat: float, sign_u: float) -> Any:
-    """``discrete_law`` (the flatness feed-forward + discrete feedback) -> its ``LawOutput``."""
-    try:
-        from eha_control.core.laws import discrete_law
-    except ImportError:
-        from eha_control.core.controller import discrete_law
+    """``discrete_law`` (the flatness feed-forward + discrete feedback) -> its ``LawOutput``,
+    with the observer's load model tau_L = mL_hat sin(d x)."""
+    from eha_control.core.controller import LawOutput
+    from eha_control.core.laws import discrete_law
 
-    return discrete_law(p, gain, dt, *x, tuple(ref), mL_hat, sign_u)
+    return LawOutput(*discrete_law(p, gain, dt)(*x, *ref, 0.0, mL_hat, sign_u))
 
 
 def _observer(p: EHAParams, Ka: float, mu: int, mL0: float, dt: float) -> Any:
