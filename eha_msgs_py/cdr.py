@@ -15,10 +15,12 @@ from typing import Any
 
 from eha_msgs_py.errors import ContractError, joint_index, require_finite
 
-__all__ = ['CommandWriter', 'JointStateCdr', 'SignalsWriter', 'StateWriter', 'clock_cdr',
-           'read_command_cdr', 'read_reference_cdr', 'read_signals_cdr', 'read_state_cdr']
+__all__ = ['HorizonWriter', 'JointStateCdr', 'SeriesWriter', 'SignalSeriesWriter',
+           'StateSeriesWriter', 'StateWriter', 'TrajectoryCdr', 'clock_cdr', 'read_horizon_cdr',
+           'read_reference_cdr', 'read_signal_series_cdr', 'read_state_series_cdr',
+           'read_trajectory_cdr', 'trajectory_span']
 
-JOINT_STATES_NAME = 'joint_states'
+STATE_SERIES_NAME = 'joint_state_series'
 VALVE_COMMAND_NAME = 'valve_command'
 REFERENCE_NAME = 'reference'
 
@@ -87,51 +89,9 @@ def _cdr(what: str, fn: Any, data: bytes) -> Any:
         raise ContractError(msg) from None
 
 
-def _joint_state_cdr(r: _Cdr) -> tuple[int, list[str], tuple, tuple, tuple]:
+def _trajectory_cdr(r: _Cdr) -> tuple[int, str, list[str], list[tuple]]:
     stamp = r.time_ns()
-    r.skip_string()  # frame_id
-    names = r.strings()
-    return stamp, names, r.doubles(), r.doubles(), r.doubles()
-
-
-def read_signals_cdr(data: bytes) -> tuple[int, tuple[float, ...]]:
-    """(stamp_ns, position values) straight from a serialized ``JointState`` (a subscription
-    with ``raw=True``): about half the receive cost of building the Python message, for
-    monitors of the observation topics.  Little-endian CDR as rmw_fastrtps writes it;
-    ``ContractError`` for anything else or a truncated buffer."""
-    stamp, _, pos, _, _ = _cdr('JointState', _joint_state_cdr, data)
-    return (stamp, pos)
-
-
-def read_state_cdr(data: bytes, joint: str) -> tuple[int, float, float, float]:
-    """``read_state`` from the serialized message (``raw=True`` subscription)."""
-    stamp, names, pos, vel, eff = _cdr(JOINT_STATES_NAME, _joint_state_cdr, data)
-    i = joint_index(names, joint, JOINT_STATES_NAME)
-    n = len(names)
-    if len(pos) != n or len(vel) != n or len(eff) != n:
-        e = (f'{JOINT_STATES_NAME}: {n} names but {len(pos)} positions, '
-             f'{len(vel)} velocities, {len(eff)} efforts')
-        raise ContractError(e)
-    vals = (pos[i], vel[i], eff[i])
-    require_finite(vals, JOINT_STATES_NAME)
-    return (stamp, *vals)
-
-
-def read_command_cdr(data: bytes, joint: str,
-                     what: str = VALVE_COMMAND_NAME) -> tuple[int, float]:
-    """``read_command`` from the serialized message (``raw=True`` subscription)."""
-    stamp, names, _, _, eff = _cdr(what, _joint_state_cdr, data)
-    i = joint_index(names, joint, what)
-    if len(eff) != len(names):
-        e = f'{what}: {len(names)} names but {len(eff)} efforts'
-        raise ContractError(e)
-    require_finite((eff[i],), what)
-    return (stamp, eff[i])
-
-
-def _trajectory_cdr(r: _Cdr) -> tuple[int, list[str], list[tuple]]:
-    stamp = r.time_ns()
-    r.skip_string()
+    frame_id = r.string()
     names = r.strings()
     points = []
     body, u32, unpack, d1 = r.body, _U32.unpack_from, _struct.unpack_from, _D1.unpack_from
@@ -158,7 +118,7 @@ def _trajectory_cdr(r: _Cdr) -> tuple[int, list[str], list[tuple]]:
         off += 8
         points.append((sec * 1_000_000_000 + nsec, *seqs))
     r.off = off
-    return stamp, names, points
+    return stamp, frame_id, names, points
 
 
 def read_reference_cdr(data: bytes,
@@ -166,7 +126,7 @@ def read_reference_cdr(data: bytes,
     """``read_reference`` from the serialized message (``raw=True`` subscription): a
     20-point preview costs ~40 us this way against ~150 us to build the Python message and
     read it."""
-    base, names, points = _cdr(REFERENCE_NAME, _trajectory_cdr, data)
+    base, _frame, names, points = _cdr(REFERENCE_NAME, _trajectory_cdr, data)
     j = joint_index(names, joint, REFERENCE_NAME)
     n = len(names)
     out = []
@@ -270,42 +230,6 @@ class StateWriter:
         return self._pack(_ENCAPSULATION, sec, nsec, c[0], x1, c[1], x2, c[2], force)
 
 
-class CommandWriter:
-    """``valve_command`` / ``applied_current`` as bytes: ``pack(stamp_ns, current)``."""
-
-    __slots__ = ('_pack', '_c')
-
-    def __init__(self, joint: str) -> None:
-        w = JointStateCdr([joint], 0, 0, 1)
-        self._pack = w._struct.pack  # noqa: SLF001
-        self._c = w._consts  # noqa: SLF001
-
-    def pack(self, stamp_ns: int, current: float) -> bytes:
-        sec, nsec = divmod(stamp_ns, 1_000_000_000)
-        return self._pack(_ENCAPSULATION, sec, nsec, self._c[0], current)
-
-
-class SignalsWriter:
-    """``controller_state`` / ``sim/ground_truth`` as bytes: ``pack(stamp_ns, values)``
-    (``make_signals``'s message: the names, the values in ``position``)."""
-
-    __slots__ = ('_pack', '_c', 'n')
-
-    def __init__(self, names: tuple[tuple[str, str], ...]) -> None:
-        self.n = len(names)
-        w = JointStateCdr([n for n, _ in names], self.n, 0, 0)
-        self._pack = w._struct.pack  # noqa: SLF001
-        self._c = w._consts  # noqa: SLF001
-
-    def pack(self, stamp_ns: int, values: Sequence[float]) -> bytes:
-        if len(values) != self.n:
-            msg = f'{self.n} signals expected, got {len(values)}'
-            raise ContractError(msg)
-        sec, nsec = divmod(stamp_ns, 1_000_000_000)
-        c = self._c
-        return self._pack(_ENCAPSULATION, sec, nsec, c[0], *values, c[1])
-
-
 _ENCAPSULATION = b'\x00\x01\x00\x00'  #: CDR little-endian, no options
 
 
@@ -316,3 +240,205 @@ def clock_cdr(stamp_ns: int) -> bytes:
     """``rosgraph_msgs/Clock`` at ``stamp_ns`` as bytes (``/clock``, lockstep)."""
     sec, nsec = divmod(stamp_ns, 1_000_000_000)
     return _CLOCK_CDR.pack(_ENCAPSULATION, sec, nsec)
+
+
+# ------------------------------------------------------------------------- trajectories
+class TrajectoryCdr:
+    """A ``trajectory_msgs/JointTrajectory`` of a fixed shape serialized straight to bytes.
+
+    The joint names, ``frame_id``, the number of points and the lengths of each point's
+    ``positions``, ``velocities``, ``accelerations`` and ``effort`` are fixed at
+    construction; ``pack(stamp_ns, values, offsets_ns)`` writes the stamp, every point's
+    values (flat, point by point, field by field) and its ``time_from_start`` with one
+    precompiled ``struct``: little-endian XCDR1 as rmw_fastrtps writes it
+    (``test/test_contract_cdr.py`` reads it back with rmw's deserialiser).
+    """
+
+    __slots__ = ('names', 'widths', 'n_points', 'frame_id', '_pack', '_consts', '_per_point')
+
+    def __init__(self, names: Sequence[str], widths: tuple[int, int, int, int], n_points: int,
+                 frame_id: str = '') -> None:
+        self.names, self.widths = tuple(names), widths
+        self.n_points, self.frame_id = n_points, frame_id
+        self._per_point = sum(widths)
+        fmt = ['<4siI']
+        consts: list[bytes] = []
+        chunk = bytearray()
+        off = 8  #: body offset (after the 4-byte encapsulation): the stamp is done
+
+        def align(n: int) -> None:
+            nonlocal off
+            pad = -off % n
+            chunk.extend(bytes(pad))
+            off += pad
+
+        def u32(v: int) -> None:
+            nonlocal off
+            align(4)
+            chunk.extend(_U32.pack(v))
+            off += 4
+
+        def string(text: str) -> None:
+            nonlocal off
+            raw = text.encode() + b'\x00'
+            u32(len(raw))
+            chunk.extend(raw)
+            off += len(raw)
+
+        def flush(field: str) -> None:
+            consts.append(bytes(chunk))
+            fmt.append(f'{len(chunk)}s{field}')
+            chunk.clear()
+
+        string(frame_id)
+        u32(len(self.names))
+        for name in self.names:
+            string(name)
+        u32(n_points)
+        for _ in range(n_points):
+            for n in widths:
+                u32(n)
+                if n:
+                    align(8)
+                    flush(f'{n}d')
+                    off += 8 * n
+            align(4)
+            flush('iI')  # time_from_start
+            off += 8
+        if chunk:
+            consts.append(bytes(chunk))
+            fmt.append(f'{len(chunk)}s')
+        self._pack = _struct.Struct(''.join(fmt)).pack
+        self._consts = tuple(consts)
+
+    def pack(self, stamp_ns: int, values: Sequence[float], offsets_ns: Sequence[int]) -> bytes:
+        """The message with ``values`` (``n_points`` x the point's width, flat) at
+        ``stamp_ns`` + ``offsets_ns[i]``."""
+        if len(values) != self.n_points * self._per_point or len(offsets_ns) != self.n_points:
+            msg = (f'TrajectoryCdr: {len(values)} values and {len(offsets_ns)} offsets for '
+                   f'{self.n_points} points of {self._per_point}')
+            raise ContractError(msg)
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        args: list[Any] = [_ENCAPSULATION, sec, nsec]
+        consts = iter(self._consts)
+        widths = self.widths
+        i = 0
+        for off in offsets_ns:
+            for n in widths:
+                if n:
+                    args.append(next(consts))
+                    args.extend(values[i:i + n])
+                    i += n
+            args.append(next(consts))
+            args.extend(divmod(off, 1_000_000_000))
+        args.extend(consts)
+        return self._pack(*args)
+
+
+class SeriesWriter:
+    """``TrajectoryCdr`` of every length up to a maximum, built on first use (the last
+    message of a run may hold fewer samples)."""
+
+    __slots__ = ('names', 'widths', 'frame_id', '_by_n')
+
+    def __init__(self, names: Sequence[str], widths: tuple[int, int, int, int],
+                 frame_id: str = '') -> None:
+        self.names, self.widths, self.frame_id = tuple(names), widths, frame_id
+        self._by_n: dict[int, TrajectoryCdr] = {}
+
+    def pack(self, stamp_ns: int, values: Sequence[float], offsets_ns: Sequence[int]) -> bytes:
+        """See ``TrajectoryCdr.pack``."""
+        n = len(offsets_ns)
+        w = self._by_n.get(n)
+        if w is None:
+            w = self._by_n[n] = TrajectoryCdr(self.names, self.widths, n, self.frame_id)
+        return w.pack(stamp_ns, values, offsets_ns)
+
+
+class StateSeriesWriter(SeriesWriter):
+    """``joint_state_series``: per sample positions [x1], velocities [x2], effort [A x3]."""
+
+    def __init__(self, joint: str) -> None:
+        super().__init__([joint], (1, 1, 0, 1))
+
+
+class HorizonWriter(SeriesWriter):
+    """``valve_command``: per planned sample effort [u]; ``frame_id`` = the session id."""
+
+    def __init__(self, joint: str, session: str = '') -> None:
+        super().__init__([joint], (0, 0, 0, 1), session)
+
+
+class SignalSeriesWriter(SeriesWriter):
+    """``controller_state``, ``sim/ground_truth``, ``applied_current``: joint_names are the
+    signal names, each point's ``positions`` the values at its time."""
+
+    def __init__(self, names: Sequence[tuple[str, str]]) -> None:
+        super().__init__([n for n, _ in names], (len(names), 0, 0, 0))
+
+
+def read_trajectory_cdr(data: bytes, what: str = 'JointTrajectory'
+                        ) -> tuple[int, str, list[str], list[tuple]]:
+    """(stamp_ns, frame_id, joint_names, points) of a serialized ``JointTrajectory``;
+    points[i] = (time_from_start_ns, positions, velocities, accelerations, effort)."""
+    return _cdr(what, _trajectory_cdr, data)
+
+
+def read_state_series_cdr(data: bytes, joint: str) -> list[tuple[int, float, float, float]]:
+    """``joint_state_series``: [(sample stamp_ns, x1 m, x2 m/s, force N)] of ``joint``, or
+    ``ContractError`` (wrong joint, a point without one value per field, non-finite)."""
+    base, _frame, names, points = _cdr(STATE_SERIES_NAME, _trajectory_cdr, data)
+    j = joint_index(names, joint, STATE_SERIES_NAME)
+    n = len(names)
+    out = []
+    for off, pos, vel, _acc, eff in points:
+        if not (len(pos) == len(vel) == len(eff) == n):
+            msg = f'{STATE_SERIES_NAME}: a point does not carry {n} positions/velocities/efforts'
+            raise ContractError(msg)
+        vals = (pos[j], vel[j], eff[j])
+        require_finite(vals, STATE_SERIES_NAME)
+        out.append((base + off, *vals))
+    if not out:
+        msg = f'{STATE_SERIES_NAME}: no points'
+        raise ContractError(msg)
+    return out
+
+
+def read_horizon_cdr(data: bytes, joint: str) -> tuple[int, str, list[tuple[int, float]]]:
+    """``valve_command``: (stamp_ns of the sample it answers, session id, [(sample stamp_ns,
+    current A)]) of ``joint``, or ``ContractError``."""
+    base, frame, names, points = _cdr(VALVE_COMMAND_NAME, _trajectory_cdr, data)
+    j = joint_index(names, joint, VALVE_COMMAND_NAME)
+    n = len(names)
+    out = []
+    for off, _pos, _vel, _acc, eff in points:
+        if len(eff) != n:
+            msg = f'{VALVE_COMMAND_NAME}: a point does not carry {n} efforts'
+            raise ContractError(msg)
+        require_finite((eff[j],), VALVE_COMMAND_NAME)
+        out.append((base + off, eff[j]))
+    if not out:
+        msg = f'{VALVE_COMMAND_NAME}: no points'
+        raise ContractError(msg)
+    return base, frame, out
+
+
+def read_signal_series_cdr(data: bytes, what: str = 'signal series'
+                           ) -> tuple[list[str], list[tuple[int, tuple[float, ...]]]]:
+    """A signal series (``controller_state``, ``sim/ground_truth``, ``applied_current``):
+    (signal names, [(sample stamp_ns, values)])."""
+    base, _frame, names, points = _cdr(what, _trajectory_cdr, data)
+    return names, [(base + off, pos) for off, pos, _v, _a, _e in points]
+
+
+def trajectory_span(data: bytes) -> tuple[int, int]:
+    """(header stamp_ns, number of points) of a serialized ``JointTrajectory``, without
+    reading the points: what a recorder needs to count the samples it keeps."""
+    def span(r: _Cdr) -> tuple[int, int]:
+        stamp = r.time_ns()
+        r.skip_string()  # frame_id
+        for _ in range(r.u32()):
+            r.skip_string()
+        return stamp, r.u32()
+
+    return _cdr('JointTrajectory', span, data)

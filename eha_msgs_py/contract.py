@@ -14,6 +14,7 @@ which are built lazily by ``qos()``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,9 +31,10 @@ from eha_msgs_py.units import force_from_pressure, pressure_from_force
 
 __all__ = [
     'APPLIED_CURRENT',
+    'APPLIED_SIGNALS',
     'CLOCK',
-    'CONTROLLER_STATE',
     'CONTROLLER_SIGNALS',
+    'CONTROLLER_STATE',
     'ContractError',
     'DIAGNOSTICS',
     'ESTOP',
@@ -40,23 +42,24 @@ __all__ = [
     'GROUND_TRUTH',
     'GROUND_TRUTH_SIGNALS',
     'JOINT_STATES',
+    'JOINT_STATE_SERIES',
     'REFERENCE',
+    'SERIES_TOPICS',
     'SERVICES',
+    'SOURCE_CODES',
     'Service',
     'TOPICS',
     'Topic',
     'VALVE_COMMAND',
     'check_stamp',
     'force_from_pressure',
-    'make_command',
+    'make_horizon',
     'make_reference',
-    'make_signals',
     'make_state',
+    'make_state_series',
     'ns_to_time',
     'pressure_from_force',
-    'read_command',
     'read_reference',
-    'read_signals',
     'read_state',
     'time_to_ns',
 ]
@@ -108,17 +111,18 @@ class Topic:
         return f'{rel}, keep last {self.depth}, {dur}'
 
 
-#: Named signals of ``controller_state`` (values in ``position[i]``), with units.
+#: Named signals of ``controller_state`` (one point per measured sample, values in
+#: ``points[i].positions``), with units.
 CONTROLLER_SIGNALS: tuple[tuple[str, str], ...] = (
-    ('e1', 'm'),  # x1 - x1d at the sample (measured position)
+    ('e1', 'm'),  # y1 - x1d at the sample (measured position)
     ('x1d', 'm'),  # reference position at the sample
-    ('mL_hat', 'N'),  # observer estimate of the load amplitude
-    ('tau_L_hat', 'N'),  # estimated load force mL_hat sin(d x1)
-    ('x3_star', 'Pa'),  # desired load pressure of the law
-    ('u', 'A'),  # commanded current (same as valve_command)
+    ('mL_hat', 'N'),  # observer estimate of the load amplitude, after the sample
+    ('tau_L_hat', 'N'),  # estimated load force mL_hat sin(d y1)
+    ('x3_star', 'Pa'),  # the law's desired load pressure planned for the sample
+    ('u', 'A'),  # the current planned for the sample (the newest horizon's element for it)
 )
 
-#: Named signals of ``sim/ground_truth`` (values in ``position[i]``), with units.
+#: Named signals of ``sim/ground_truth``, with units.
 GROUND_TRUTH_SIGNALS: tuple[tuple[str, str], ...] = (
     ('x1', 'm'),
     ('x2', 'm/s'),
@@ -127,28 +131,50 @@ GROUND_TRUTH_SIGNALS: tuple[tuple[str, str], ...] = (
     ('tau_L', 'N'),
 )
 
-#: History depth of the observation-only topics (``controller_state``, ``sim/ground_truth``):
-#: deep, so a monitor or recorder that falls behind for a moment (1 s at 1 kHz) catches up
-#: through reliable re-sends instead of losing samples.  The control topics stay shallow: a
-#: stale state or command is worse than none.
+#: Named signals of ``applied_current``: the current the device applied over
+#: [t_k, t_{k+1}) and where it came from (``SOURCE_CODES``).
+APPLIED_SIGNALS: tuple[tuple[str, str], ...] = (
+    ('current', 'A'),
+    ('source', 'code'),
+)
+#: ``applied_current``'s ``source``: the newest horizon due for the sample (fresh), an older
+#: one (buffered), none (uncovered: the watchdog's 0 A), before the first command (idle),
+#: the plant's safe state (e-stop, driver fault, disabled: 0 A).
+SOURCE_CODES: tuple[str, ...] = ('fresh', 'buffered', 'uncovered', 'idle', 'safe')
+
+#: History depth of the observation-only topics: deep, so a monitor or recorder that falls
+#: behind for a moment catches up through reliable re-sends instead of losing samples.  The
+#: control topics stay shallow: a stale state or command is worse than none.
 OBSERVATION_DEPTH = 1000
-#: Writer history of every reliable topic (``Topic.writer_qos``): 1 s at 1 kHz
+#: Writer history of every reliable topic (``Topic.writer_qos``)
 WRITER_DEPTH = 1000
 
-JOINT_STATES = Topic(
-    'joint_states', JointState, 'plant (sim or driver)',
-    'name=[joint]; position=[x1 m]; velocity=[x2 m/s]; effort=[A*x3 N, hydraulic force]; '
-    'stamp = sample time',
+_SERIES = ('points[i] at header.stamp + time_from_start (= i/rate): the samples of one '
+           'message, samples_per_message of them (the run\'s last message may hold fewer)')
+
+JOINT_STATE_SERIES = Topic(
+    'joint_state_series', JointTrajectory, 'plant (sim or driver)',
+    'joint_names=[joint]; ' + _SERIES + ': positions=[x1 m], velocities=[x2 m/s], '
+    'effort=[A*x3 N, hydraulic force]; header.stamp = time of points[0]',
 )
 VALVE_COMMAND = Topic(
-    'valve_command', JointState, 'controller',
-    'name=[joint]; effort=[u A, servo-valve current]; position, velocity empty; '
-    'stamp = stamp of the joint_states sample it was computed from',
+    'valve_command', JointTrajectory, 'controller',
+    'the horizon: joint_names=[joint]; points[i].effort=[u A] for the sample at header.stamp '
+    '+ time_from_start; header.stamp = the newest joint_state_series sample it answers; '
+    'header.frame_id = the controller session',
 )
 APPLIED_CURRENT = Topic(
-    'applied_current', JointState, 'plant (sim or driver)',
-    'name=[joint]; effort=[current actually applied over the sample, after limits and '
-    'watchdog, A]; stamp = sample time',
+    'applied_current', JointTrajectory, 'plant (sim or driver)',
+    'joint_names=[' + ', '.join(n for n, _ in APPLIED_SIGNALS) + ']; ' + _SERIES
+    + ': positions=[current applied over the sample, after limits and watchdog, A; source: '
+    + ', '.join(f'{i} {n}' for i, n in enumerate(SOURCE_CODES)) + ']',
+    depth=OBSERVATION_DEPTH,
+)
+JOINT_STATES = Topic(
+    'joint_states', JointState, 'plant (sim or driver)',
+    'for standard tools (RViz, robot_state_publisher, PlotJuggler), the newest sample at '
+    'joint_states_rate: name=[joint]; position=[x1 m]; velocity=[x2 m/s]; effort=[A*x3 N]; '
+    'stamp = sample time',
 )
 REFERENCE = Topic(
     'reference', JointTrajectory, 'reference',
@@ -157,15 +183,15 @@ REFERENCE = Topic(
     'i/rate; header.stamp = time of points[0]; preview of `preview` samples',
 )
 CONTROLLER_STATE = Topic(
-    'controller_state', JointState, 'controller',
-    'name=[' + ', '.join(n for n, _ in CONTROLLER_SIGNALS) + ']; position[i] = value in '
-    + ', '.join(u for _, u in CONTROLLER_SIGNALS) + '; stamp = state sample time',
+    'controller_state', JointTrajectory, 'controller',
+    'joint_names=[' + ', '.join(n for n, _ in CONTROLLER_SIGNALS) + ']; ' + _SERIES
+    + ': positions[i] = value in ' + ', '.join(u for _, u in CONTROLLER_SIGNALS),
     depth=OBSERVATION_DEPTH,
 )
 GROUND_TRUTH = Topic(
-    'sim/ground_truth', JointState, 'sim only',
-    'name=[' + ', '.join(n for n, _ in GROUND_TRUTH_SIGNALS) + ']; position[i] = noise-free '
-    'value in ' + ', '.join(u for _, u in GROUND_TRUTH_SIGNALS) + '; stamp = sample time',
+    'sim/ground_truth', JointTrajectory, 'sim only',
+    'joint_names=[' + ', '.join(n for n, _ in GROUND_TRUTH_SIGNALS) + ']; ' + _SERIES
+    + ': positions = noise-free values in ' + ', '.join(u for _, u in GROUND_TRUTH_SIGNALS),
     depth=OBSERVATION_DEPTH,
 )
 ESTOP = Topic(
@@ -175,12 +201,14 @@ ESTOP = Topic(
 )
 DIAGNOSTICS = Topic(
     '/diagnostics', DiagnosticArray, 'every node',
-    'diagnostic_msgs status per node: loop rate, deadline misses, latency, faults',
+    'diagnostic_msgs status per node: loop rate, samples, commands, latency, faults',
 )
 CLOCK = Topic(
-    '/clock', Clock, 'sim (lockstep mode only)', 'simulated time, one tick per sample',
+    '/clock', Clock, 'sim (lockstep mode only)', 'simulated time, one tick per message',
     depth=1,
 )
+#: the topics that carry the samples of the run (a recorder that keeps them keeps the run)
+SERIES_TOPICS = ('joint_state_series', 'applied_current', 'controller_state', 'sim/ground_truth')
 
 
 @dataclass(frozen=True)
@@ -203,8 +231,8 @@ ESTOP_RESET = Service(
 SERVICES: tuple[Service, ...] = (ESTOP_RESET,)
 
 TOPICS: tuple[Topic, ...] = (
-    JOINT_STATES, VALVE_COMMAND, APPLIED_CURRENT, REFERENCE, CONTROLLER_STATE, GROUND_TRUTH,
-    ESTOP, DIAGNOSTICS, CLOCK,
+    JOINT_STATE_SERIES, VALVE_COMMAND, APPLIED_CURRENT, JOINT_STATES, REFERENCE,
+    CONTROLLER_STATE, GROUND_TRUTH, ESTOP, DIAGNOSTICS, CLOCK,
 )
 
 
@@ -255,27 +283,33 @@ def read_state(msg: JointState, joint: str) -> tuple[int, float, float, float]:
     return (time_to_ns(msg.header.stamp), *vals)
 
 
-def make_command(stamp_ns: int, joint: str, current: float,
-                 msg: JointState | None = None, topic: Topic = VALVE_COMMAND) -> JointState:
-    """``valve_command`` (or ``applied_current``) message with the current in ``effort`` [A]."""
-    msg = msg if msg is not None else JointState()
+def _point(positions: Sequence[float] = (), velocities: Sequence[float] = (),
+           effort: Sequence[float] = (), off_ns: int = 0) -> JointTrajectoryPoint:
+    pt = JointTrajectoryPoint()
+    pt.positions, pt.velocities, pt.effort = list(positions), list(velocities), list(effort)
+    pt.time_from_start = Duration(sec=off_ns // 1_000_000_000, nanosec=off_ns % 1_000_000_000)
+    return pt
+
+
+def make_state_series(stamp_ns: int, dt_ns: int, joint: str,
+                      samples: Sequence[tuple[float, float, float]]) -> JointTrajectory:
+    """``joint_state_series`` message: samples[i] = (x1, x2, force) at stamp + i dt."""
+    msg = JointTrajectory()
     msg.header.stamp = ns_to_time(stamp_ns)
-    msg.name = [joint]
-    msg.position = []
-    msg.velocity = []
-    msg.effort = [current]
+    msg.joint_names = [joint]
+    msg.points = [_point([x1], [x2], [f], i * dt_ns) for i, (x1, x2, f) in enumerate(samples)]
     return msg
 
 
-def read_command(msg: JointState, joint: str,
-                 topic: Topic = VALVE_COMMAND) -> tuple[int, float]:
-    """(stamp_ns, current A) of ``joint``, or ``ContractError``."""
-    i = joint_index(msg.name, joint, topic.name)
-    if len(msg.effort) != len(msg.name):
-        e = f'{topic.name}: {len(msg.name)} names but {len(msg.effort)} efforts'
-        raise ContractError(e)
-    require_finite((msg.effort[i],), topic.name)
-    return (time_to_ns(msg.header.stamp), msg.effort[i])
+def make_horizon(answered_ns: int, joint: str, currents: Sequence[tuple[int, float]],
+                 session: str = '') -> JointTrajectory:
+    """``valve_command`` message: currents[i] = (offset from ``answered_ns`` [ns], u [A])."""
+    msg = JointTrajectory()
+    msg.header.stamp = ns_to_time(answered_ns)
+    msg.header.frame_id = session
+    msg.joint_names = [joint]
+    msg.points = [_point(effort=[u], off_ns=off) for off, u in currents]
+    return msg
 
 
 def make_reference(stamp_ns: int, dt_ns: int, joint: str,
@@ -315,20 +349,6 @@ def read_reference(msg: JointTrajectory,
         off = pt.time_from_start.sec * 1_000_000_000 + pt.time_from_start.nanosec
         out.append((base + off, vals))
     return out
-
-
-def make_signals(stamp_ns: int, names: tuple[tuple[str, str], ...],
-                 values: list[float], msg: JointState | None = None) -> JointState:
-    """``controller_state`` / ``sim/ground_truth`` message: named values in ``position``."""
-    msg = msg if msg is not None else JointState()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.name = [n for n, _ in names]
-    msg.position = list(values)
-    return msg
-
-
-def read_signals(msg: JointState) -> tuple[int, dict[str, float]]:
-    return (time_to_ns(msg.header.stamp), dict(zip(msg.name, msg.position)))
 
 
 def markdown_table() -> str:

@@ -1,20 +1,26 @@
 """The driver contract: what a hardware author implements to put a real actuator on the bus.
 
-A driver only talks to the device.  Everything else — the sample clock, the contract topics
-(``joint_states``, ``applied_current``, ``valve_command``, ``estop``), message validation,
-the command watchdog, current/position/velocity limits, the e-stop latch, fault handling and
-``/diagnostics`` — is the shared plant node ``eha_sim.ros.sim_node.PlantNode``, the same code for
-the simulation (``SimDriver`` below) and for every hardware driver (``eha_sim.device.udp_driver``).
+A driver talks to a *device* that runs the sample clock and applies commands as horizons
+(``eha_sim.horizon``): it keeps the newest horizons, applies each sample's element, and falls
+back to 0 A, latched, when none covers a sample (the watchdog lives in the device, since a
+device's watchdog does not stall with its host).  Everything else — the contract topics
+(``joint_state_series``, ``applied_current``, ``valve_command``, ``estop``), message
+validation, the e-stop latch, fault handling and ``/diagnostics`` — is the shared plant node
+``eha_sim.ros.sim_node.PlantNode``, the same code for the simulation (``SimDriver`` below) and
+for every hardware driver (``eha_sim.device.udp_driver``).
 
-Per sample (``rate_hz``) the node calls, from one thread:
+The node calls, from one thread:
 
-1. ``read()`` -> ``Reading``: the sensors *now* (position [m], velocity [m/s], load pressure
-   [Pa]).  A device without a velocity sensor differentiates the position itself
-   (``Differentiator``).  Raise ``DriverError`` when there is no valid, fresh reading.
-2. ``write(current)``: the valve current [A] to apply from now until the next ``write`` —
-   already limited and watchdog-checked by the node.  Raise ``DriverError`` if it cannot be
-   delivered.
-3. ``safe()``: best effort 0 A (called on a fault and at shutdown); must never raise.
+* ``send(horizon)``: forward a checked, saturated horizon (``eha_sim.horizon.Horizon``:
+  currents for consecutive samples, the sample it answers, its receipt time).  Raise
+  ``DriverError`` if it cannot be delivered.
+* ``read(until)`` -> ``list[Reading]``: every sample the device has measured since the last
+  call, up to sample ``until`` (the node's sample clock: the samples due by now), each with
+  the current the device applied over it and where that came from.  A device that has no
+  new sample yet returns ``[]``; raise ``DriverError`` when it cannot be read.  A device
+  without a velocity sensor differentiates the position itself (``Differentiator``).
+* ``safe()``: best effort 0 A, latched in the device until ``enable()`` (a fault, the e-stop,
+  shutdown); must never raise.  ``enable()`` leaves it.
 
 ``open()`` once before the first sample (raise ``DriverError`` if the device is absent),
 ``close()`` once at the end.  ``Reading.faults`` reports faults the device itself detected
@@ -24,10 +30,13 @@ Per sample (``rate_hz``) the node calls, from one thread:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+from eha_sim.horizon import Horizon, HorizonBuffer
 from eha_sim.plant import Plant, PlantConfig
+from eha_sim.safety import SafetyLayer
 
 __all__ = ['Differentiator', 'Driver', 'DriverError', 'Reading', 'SimDriver']
 
@@ -38,9 +47,14 @@ class DriverError(RuntimeError):
 
 @dataclass(frozen=True)
 class Reading:
+    """One sample as the device measured it, and what it applied over it."""
+
+    k: int  #: sample index (the device's clock)
     x1: float  #: position [m]
     x2: float  #: velocity [m/s]
     x3: float  #: load pressure [Pa]
+    applied: float = 0.0  #: current applied over [t_k, t_{k+1}) [A]
+    source: int = 3  #: where it came from (``eha_sim.horizon`` codes; 3 = idle)
     #: noise-free (x1, x2, x3, mL, tau_L) where the device knows it (sim, emulator); None
     #: for real hardware (then no ``sim/ground_truth`` is published)
     truth: tuple[float, float, float, float, float] | None = None
@@ -56,11 +70,13 @@ class Driver(Protocol):
 
     def open(self) -> None: ...
 
-    def read(self) -> Reading: ...
+    def send(self, horizon: Horizon) -> None: ...
 
-    def write(self, current: float) -> None: ...
+    def read(self, until: int) -> list[Reading]: ...
 
     def safe(self) -> None: ...
+
+    def enable(self) -> None: ...
 
     def close(self) -> None: ...
 
@@ -83,20 +99,27 @@ class Differentiator:
 
 
 class SimDriver:
-    """The simulated actuator: ``eha_sim.plant.Plant`` behind the driver contract.
+    """The simulated actuator: ``eha_sim.plant.Plant`` behind a device that applies horizons.
 
-    ``read()`` is the measurement of the current sample, ``write(u)`` integrates one sample
-    period with ``u`` held (so the sim's time advances one sample per ``write``).
+    ``read(until)`` plays the device for every sample up to ``until``: at each sample k it
+    measures, takes the current of the newest horizon covering k at its sample time
+    (``time_of(k)``, the device's clock; ``None`` in lockstep: every horizon has arrived),
+    passes it through the safety layer's per-sample limits and integrates one period.  So the
+    samples a stalled host process slept through get what a device would have applied.
     """
 
     supports_lockstep = True
 
-    def __init__(self, cfg: PlantConfig) -> None:
+    def __init__(self, cfg: PlantConfig, device: HorizonBuffer, safety: SafetyLayer,
+                 time_of: Callable[[int], int | None]) -> None:
         self.plant = Plant(cfg)
-        self._y = self.plant.measure()
+        self.device = device
+        self.safety = safety
+        self.time_of = time_of
 
     @property
     def cfg(self) -> PlantConfig:
+        """The plant's configuration."""
         return self.plant.cfg
 
     def reconfigure(self, cfg: PlantConfig) -> None:
@@ -108,22 +131,35 @@ class SimDriver:
         self.plant = plant
 
     def open(self) -> None:
-        pass
+        """Nothing to open."""
 
-    def read(self) -> Reading:
-        p = self.plant
-        x = p.x
-        t = p.t
-        y = self._y
-        return Reading(y[0], y[1], y[2],
-                       (x[0], x[1], x[2], p.cfg.load.amplitude(t), p.tau_l(t, x[0])))
+    def send(self, horizon: Horizon) -> None:
+        """The device takes the horizon (with its receipt time)."""
+        self.device.receive(horizon.answered, horizon.first, horizon.currents, horizon.rx_ns)
 
-    def write(self, current: float) -> None:
-        self.plant.advance(current)
-        self._y = self.plant.measure()
+    def read(self, until: int) -> list[Reading]:
+        """Measure, apply and integrate every sample from the next one to ``until``."""
+        p, device, safety, time_of = self.plant, self.device, self.safety, self.time_of
+        out = []
+        while p.k <= until:
+            k = p.k
+            x = p.x
+            t = p.t
+            y1, y2, y3 = p.measure()
+            u, source = device.current_for(k, time_of(k))
+            u = safety.limit(u, y1, y2)
+            out.append(Reading(k, y1, y2, y3, u, source,
+                               (x[0], x[1], x[2], p.cfg.load.amplitude(t), p.tau_l(t, x[0]))))
+            p.advance(u)
+        return out
 
     def safe(self) -> None:
-        pass
+        """0 A from the next sample on, latched until ``enable``."""
+        self.device.disable()
+
+    def enable(self) -> None:
+        """Apply horizons again."""
+        self.device.enable()
 
     def close(self) -> None:
-        pass
+        """Nothing to close."""

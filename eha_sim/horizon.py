@@ -16,7 +16,9 @@ device's clock: the buffer never looks at when the host process got round to ask
 * **uncovered** if none covers k: the watchdog trips and latches 0 A until a horizon that
   answers a sample at or after the trip covers a sample (a command sent before the trip, taken
   from a queue after it, proves nothing about the controller now);
-* **idle** before the first horizon ever arrived (0 A, the watchdog not yet armed).
+* **idle** before the first horizon ever arrived (0 A, the watchdog not yet armed);
+* **safe** while the device is disabled (``disable()``: the plant's e-stop or a driver
+  fault; 0 A, every horizon held dropped, until ``enable()``).
 
 The sim (``eha_sim.driver.SimDriver``), the UDP device emulator and any device firmware run this
 one logic; the plant node only forwards the horizons.  Pure Python: no ROS.
@@ -28,12 +30,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ['BUFFERED', 'FRESH', 'IDLE', 'SOURCES', 'UNCOVERED', 'Horizon', 'HorizonBuffer',
-           'due_sample']
+__all__ = ['BUFFERED', 'FRESH', 'IDLE', 'SAFE', 'SOURCES', 'UNCOVERED', 'Horizon',
+           'HorizonBuffer', 'due_sample']
 
-FRESH, BUFFERED, UNCOVERED, IDLE = 0, 1, 2, 3
-#: source code -> name, as ``applied_current`` and the summaries give them
-SOURCES = ('fresh', 'buffered', 'uncovered', 'idle')
+FRESH, BUFFERED, UNCOVERED, IDLE, SAFE = 0, 1, 2, 3, 4
+#: source code -> name, as ``applied_current`` and the summaries give them (the contract's
+#: ``SOURCE_CODES``)
+SOURCES = ('fresh', 'buffered', 'uncovered', 'idle', 'safe')
 
 
 def due_sample(k: int, delay: int, batch: int) -> int:
@@ -62,24 +65,26 @@ class HorizonBuffer:
     """The newest ``keep`` horizons and the watchdog latch (see the module doc)."""
 
     def __init__(self, delay: int, batch: int, timeout_ns: int | None = None, keep: int = 4,
-                 zero: Any = 0.0) -> None:
+                 zero: Any = 0.0, uncovered: Any = None) -> None:
         if delay < 0 or batch < 1 or keep < 1:
             msg = f'HorizonBuffer needs delay >= 0, batch >= 1, keep >= 1; got {delay}, {batch}, {keep}'
             raise ValueError(msg)
         self.delay, self.batch, self.timeout_ns, self.keep = delay, batch, timeout_ns, keep
-        self.zero = zero
+        self.zero = zero  #: the current while idle or safe
+        self.uncovered = zero if uncovered is None else uncovered  #: the watchdog's current
         self.held: list[Horizon] = []  #: newest last
+        self.disabled = False
         self.armed = False  #: a horizon has arrived
         self.tripped = False
         self.trip_sample: int | None = None  #: the sample the watchdog tripped at
         self.trips = 0
-        self.counts = [0, 0, 0, 0]  #: samples by source (FRESH, BUFFERED, UNCOVERED, IDLE)
+        self.counts = [0, 0, 0, 0, 0]  #: samples by source (FRESH ... SAFE)
         self.stale_after_trip = 0  #: horizons answering a sample before the trip, taken after
 
     def receive(self, answered: int, first: int, currents: Sequence[Any], rx_ns: int) -> bool:
         """Take a horizon; False (and ignored) if it is not newer than the newest held."""
         held = self.held
-        if held and answered <= held[-1].answered:
+        if self.disabled or (held and answered <= held[-1].answered):
             return False
         if self.tripped and self.trip_sample is not None and answered < self.trip_sample:
             self.stale_after_trip += 1
@@ -89,6 +94,15 @@ class HorizonBuffer:
         self.armed = True
         return True
 
+    def disable(self) -> None:
+        """The safe state: 0 A from now on, the horizons held dropped, until ``enable``."""
+        self.disabled = True
+        self.held.clear()
+
+    def enable(self) -> None:
+        """Leave the safe state: the next horizon that arrives is applied."""
+        self.disabled = False
+
     def newest(self) -> Horizon | None:
         """The newest horizon held."""
         return self.held[-1] if self.held else None
@@ -96,6 +110,9 @@ class HorizonBuffer:
     def current_for(self, k: int, t_ns: int | None = None) -> tuple[Any, int]:
         """(current, source) for sample ``k`` at its sample time ``t_ns`` (None: every held
         horizon has arrived, as in lockstep and offline).  Counts the source."""
+        if self.disabled:
+            self.counts[SAFE] += 1
+            return self.zero, SAFE
         if not self.armed:
             self.counts[IDLE] += 1
             return self.zero, IDLE
@@ -118,7 +135,7 @@ class HorizonBuffer:
             self.trip_sample = k
             self.trips += 1
         self.counts[UNCOVERED] += 1
-        return self.zero, UNCOVERED
+        return self.uncovered, UNCOVERED
 
     def summary(self) -> dict[str, int]:
         """Samples by source, watchdog trips, stale horizons after a trip."""

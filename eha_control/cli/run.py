@@ -1,22 +1,22 @@
 """``eha run`` — one-command bring-up of the sim, controller and reference nodes.
 
-Starts every node as its own process, the way ``ros2 run`` would (the console script if it
-is on PATH, else ``python -m <module>``), with
-``--ros-args --params-file FILE -p <node>:<param>:=<value> ...`` (node-qualified, so a
-``--set`` beats the file's section), watches the run with an in-process monitor node
-(``sim/ground_truth`` + ``controller_state``), prints progress on stderr, stops the nodes at
-the end (SIGINT, then SIGTERM, then SIGKILL) and prints the metrics (``--json``: the same
-keys as ``eha sim --json`` plus ``rate_hz``, ``lost_commands``, ``rtt_p50_s``, ``rtt_p99_s``,
-measured at the sim node and read from its summary file).
+In four steps: **resolve** the parameters (the params file, ``--set``/``--case``/``--seed``/
+``--delay``), **launch** every node as its own process the way ``ros2 run`` would
+(``eha_control.cli.bringup``), **supervise** the run (progress on stderr from the plant's
+``/diagnostics``, node deaths, the end of the run: the sim's summary file), and
+**summarise** (stop the nodes, the recorder first; the metrics from the bag's report, or
+with ``--no-record`` from the monitor's samples; ``--json``: the keys of ``eha sim --json``
+plus the live loop's: samples planned/published/fresh/buffered/uncovered, RTT percentiles,
+``first_sample_s``, CPU per process and in total).
 
-The processes are a list of ``ProcessSpec`` (``process_specs``): adding a fourth one (the
-recorder) is one more entry.  Exit codes: 0 run complete and every node exited cleanly; 1 a
-node failed, or the run did not complete; 2 bad usage or bad parameters; 130 interrupted.
+Exit codes: 0 run complete and every node exited cleanly; 1 a node failed, or the run did
+not complete; 2 bad usage or bad parameters; 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -26,21 +26,23 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eha_control import params as P
+from eha_control import params
+from eha_control.analysis.loop import LoopTiming
 from eha_control.cli.bringup import (PLANT_PROCESSES, RUN_OWNED, choose_domain_id, cpu_now,
-                                     cpu_seconds, die_with_parent, free_udp_port, log_tail,
+                                     die_with_parent, free_udp_port, log_tail,
                                      process_specs, stop_processes)
-from eha_control.ros.monitor import Monitor
 from eha_control.params.node_local import REALTIME_PRIORITY
+from eha_control.ros.monitor import Monitor
 
-__all__ = ['Monitor', 'ProcessSpec', 'build_parser', 'choose_domain_id', 'main',
-           'process_specs', 'ros_arg']
+__all__ = ['Monitor', 'RunPlan', 'build_parser', 'main']
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """``eha run``'s options."""
     ap = argparse.ArgumentParser(
         prog='eha run', description='start the sim, controller and reference nodes, run, '
         'stop them, print metrics')
@@ -53,10 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--duration', type=float, default=5.0, metavar='S',
                     help='simulated seconds (default 5)')
     ap.add_argument('--seed', type=int, help='sensor noise seed (eha_sim.seed)')
-    ap.add_argument('--delay', type=int, metavar='N', help='samples of command delay: sets '
-                    'eha_sim.command_delay and eha_controller.delay_comp to N together (the '
-                    "command for sample k acts from t_{k+N}: N periods to arrive); default: "
-                    "the params file's")
+    ap.add_argument('--delay', type=int, metavar='N', help='samples of command deadline: '
+                    'sets eha_sim.command_delay and eha_controller.delay_comp to N together '
+                    "(the horizon answering a message starts N samples after its newest); "
+                    "default: the params file's")
     ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                     help='override a parameter (repeatable), e.g. eha_controller.K1=100.0')
     ap.add_argument('--json', action='store_true', help='print the metrics as JSON on stdout')
@@ -65,315 +67,409 @@ def build_parser() -> argparse.ArgumentParser:
                     'eha_driver_node against eha_emulator on 127.0.0.1, realtime only)')
     ap.add_argument('--one-process', action='store_true',
                     help='run the sim, controller and reference nodes in one process with one '
-                    'executor (eha_composed: intra-process delivery, less CPU per sample; '
-                    'simulated plant only)')
+                    'executor (eha_composed; simulated plant only)')
     ap.add_argument('--realtime-priority', type=int, default=0, metavar='P',
                     help='realtime mode: SCHED_FIFO priority P (1-98) for the plant and '
-                    'controller processes (their realtime_priority parameter; needs '
-                    'CAP_SYS_NICE, else they warn and run normally); default 0: off')
+                    'controller processes (needs CAP_SYS_NICE, else they warn and run '
+                    'normally); default 0: off.  Use it only where the loop fits with margin: '
+                    'FIFO processes that do not fit starve everything else')
     ap.add_argument('--timeout', type=float, metavar='S', help='give up after S wall seconds '
                     '(default: realtime duration + 60, lockstep 30 + 10 x duration)')
     ap.add_argument('--log-dir', metavar='DIR', help='keep node logs here (default: a '
                     'temporary directory, removed after a clean run)')
     ap.add_argument('--verbose', '-v', action='store_true',
                     help="show the nodes' log output on stderr as it comes")
-    from eha_control.cli import recording  # --- eha_recorder (issue 4): --bag DIR, --no-record
+    from eha_control.cli import recording
 
     recording.add_arguments(ap)
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:  # noqa: C901, PLR0912, PLR0915
-    opts = build_parser().parse_args(argv)
-    err = sys.stderr
+class UsageError(ValueError):
+    """Bad options or parameters: one line, exit 2."""
+
+
+@dataclass
+class RunPlan:
+    """What ``resolve`` decided: the run's parameters, processes and files."""
+
+    opts: argparse.Namespace
+    params_file: Path
+    values: dict[str, dict[str, Any]]
+    overrides: dict[str, dict[str, Any]]
+    timing: LoopTiming
+    bag: Path | None
+    lockstep: bool
+    rate: float
+    log_dir: Path = field(default_factory=Path)
+    summary_file: Path = field(default_factory=Path)
+    domain: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def planned(self) -> int:
+        """Samples the run publishes: round(duration rate) + 1."""
+        return int(round(self.opts.duration * self.rate)) + 1
+
+
+# ------------------------------------------------------------------------------ resolve
+def resolve(opts: argparse.Namespace) -> RunPlan:
+    """The run's parameters and files, or ``UsageError`` naming what is wrong."""
     try:
-        params_file = Path(opts.params) if opts.params else P.config_path('eha.yaml')
-        values = P.load_params(params_file)
-        overrides: dict[str, dict[str, Any]] = {n: {} for n in P.NODES}
-        sets = list(opts.set)
-        if opts.case is not None:
-            sets.insert(0, f'eha_sim.load_case={opts.case}')
-        if opts.seed is not None:
-            sets.insert(0, f'eha_sim.seed={opts.seed}')
-        if opts.delay is not None:
-            spec = P.SCHEMA['eha_sim']['command_delay']
-            if not spec.lo <= opts.delay <= spec.hi:
-                print(f'eha run: --delay must be an {spec.range_text()} (samples), '
-                      f'got {opts.delay}', file=err)
-                return 2
-            sets[:0] = [f'eha_sim.command_delay={opts.delay}',
-                        f'eha_controller.delay_comp={opts.delay}']
-        for s in sets:
+        params_file = Path(opts.params) if opts.params else params.config_path('eha.yaml')
+        values = params.load_params(params_file)
+        overrides: dict[str, dict[str, Any]] = {n: {} for n in params.NODES}
+        for s in _sets(opts):
             key = s.split('=', 1)[0]
             if key in RUN_OWNED:
-                print(f'eha run: --set {s}: {key} is set by eha run itself '
-                      f'({RUN_OWNED[key]})', file=err)
-                return 2
-            P.parse_override(s, values, node_local=True)
+                msg = f'--set {s}: {key} is set by eha run itself ({RUN_OWNED[key]})'
+                raise UsageError(msg)
+            params.parse_override(s, values, node_local=True)
             node, name = key.split('.', 1)
             overrides[node][name] = values[node][name]
-    except P.ParamError as exc:
-        print(f'eha run: {exc}', file=err)
-        return 2
+        timing = LoopTiming.from_params(values)
+    except (params.ParamError, ValueError) as exc:
+        raise UsageError(str(exc)) from None
     if not (opts.duration > 0 and math.isfinite(opts.duration)):
-        print(f'eha run: --duration must be > 0 s, got {opts.duration}', file=err)
-        return 2
+        msg = f'--duration must be > 0 s, got {opts.duration}'
+        raise UsageError(msg)
     rate = values['eha_sim']['rate_hz']
     if abs(rate - values['eha_controller']['rate_hz']) > 1e-9 * rate:
-        print('eha run: eha_sim.rate_hz and eha_controller.rate_hz differ', file=err)
-        return 2
+        msg = 'eha_sim.rate_hz and eha_controller.rate_hz differ'
+        raise UsageError(msg)
     lockstep = opts.mode == 'lockstep'
-    if values['eha_sim']['command_delay'] != values['eha_controller']['delay_comp']:
-        print(f"eha run: warning: eha_sim.command_delay = {values['eha_sim']['command_delay']} "
-              f"but eha_controller.delay_comp = {values['eha_controller']['delay_comp']}: the "
-              'controller compensates a different delay than the plant applies', file=err)
     prio = REALTIME_PRIORITY
     if not prio.lo <= opts.realtime_priority <= prio.hi:
-        print(f'eha run: --realtime-priority must be in [{prio.lo}, {prio.hi}], '
-              f'got {opts.realtime_priority}', file=err)
-        return 2
+        msg = f'--realtime-priority must be in [{prio.lo}, {prio.hi}], got {opts.realtime_priority}'
+        raise UsageError(msg)
     if opts.one_process and opts.plant != 'sim':
-        print(f'eha run: --one-process runs the simulated plant only (not --plant {opts.plant}):'
-              ' a hardware driver keeps its own process', file=err)
-        return 2
+        msg = (f'--one-process runs the simulated plant only (not --plant {opts.plant}): a '
+               'hardware driver keeps its own process')
+        raise UsageError(msg)
     if lockstep and opts.plant != 'sim':
-        print(f'eha run: --plant {opts.plant} runs in real time only (--mode realtime)',
-              file=err)
-        return 2
-    # --- eha_recorder (issue 4): where the bag goes (None with --no-record)
+        msg = f'--plant {opts.plant} runs in real time only (--mode realtime)'
+        raise UsageError(msg)
     from eha_control.cli import recording
 
     try:
         bag = recording.bag_dir(opts)
     except ValueError as exc:
-        print(f'eha run: {exc}', file=err)
-        return 2
-    # --- end eha_recorder
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    if not os.environ.get('ROS_DOMAIN_ID'):
-        os.environ['ROS_DOMAIN_ID'] = str(choose_domain_id())
-    domain = int(os.environ['ROS_DOMAIN_ID'])
-    keep_logs = opts.log_dir is not None
-    log_dir = Path(opts.log_dir) if keep_logs else Path(tempfile.mkdtemp(prefix='eha_run_'))
-    log_dir.mkdir(parents=True, exist_ok=True)
-    summary_file = log_dir / 'sim_summary.json'
-    summary_file.unlink(missing_ok=True)
-    specs = process_specs(overrides, lockstep=lockstep, duration=opts.duration,
-                          summary_file=summary_file, record=bag, params_file=params_file,
-                          plant=opts.plant, device_port=free_udp_port(),
-                          one_process=opts.one_process,
-                          realtime_priority=0 if lockstep else opts.realtime_priority,
-                          # lockstep publishes every planned sample exactly once
-                          expect_samples=int(round(opts.duration * rate)) + 1 if lockstep
-                          else 0)
-    timeout = opts.timeout or (opts.duration + 60.0 if not lockstep
-                               else 30.0 + 10.0 * opts.duration)
-    print(f'eha run: {opts.mode}, plant {opts.plant}'
-          f'{" (one process)" if opts.one_process else ""}, {opts.duration:g} s, '
-          f'params {params_file}, '
-          f'ROS_DOMAIN_ID={domain}, logs {log_dir}', file=err)
-    if bag is not None:  # --- eha_recorder (issue 4)
-        print(f'eha run: recording to {bag}', file=err)
+        raise UsageError(str(exc)) from None
+    plan = RunPlan(opts, params_file, values, overrides, timing, bag, lockstep, rate)
+    sim, ctl = values['eha_sim'], values['eha_controller']
+    if sim['command_delay'] != ctl['delay_comp']:
+        plan.warnings.append(
+            f"eha_sim.command_delay = {sim['command_delay']} but eha_controller.delay_comp = "
+            f"{ctl['delay_comp']}: the controller compensates a different delay than the "
+            'plant gives it')
+    return plan
 
-    def on_term(signum: int, _frame: Any) -> None:
-        raise KeyboardInterrupt  # SIGTERM/SIGHUP: stop the nodes as for Ctrl-C
 
-    old_handlers = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    monitor = Monitor(domain, rate)
-    import gc
+def _sets(opts: argparse.Namespace) -> list[str]:
+    sets = list(opts.set)
+    if opts.case is not None:
+        sets.insert(0, f'eha_sim.load_case={opts.case}')
+    if opts.seed is not None:
+        sets.insert(0, f'eha_sim.seed={opts.seed}')
+    if opts.delay is not None:
+        spec = params.SCHEMA['eha_sim']['command_delay']
+        if not spec.lo <= opts.delay <= spec.hi:
+            msg = f'--delay must be an {spec.range_text()} (samples), got {opts.delay}'
+            raise UsageError(msg)
+        sets[:0] = [f'eha_sim.command_delay={opts.delay}',
+                    f'eha_controller.delay_comp={opts.delay}']
+    return sets
 
-    gc.collect()
-    gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
+
+# ------------------------------------------------------------------------------- launch
+def launch(plan: RunPlan, monitor: Monitor) -> tuple[dict[str, subprocess.Popen[bytes]],
+                                                     dict[str, Any]]:
+    """Start the processes (the emulator first, the plant, the controller, the reference,
+    the recorder); their log files."""
+    opts = plan.opts
+    specs = process_specs(plan.overrides, lockstep=plan.lockstep, duration=opts.duration,
+                          summary_file=plan.summary_file, monitors=monitor.watchers,
+                          record=plan.bag, params_file=plan.params_file, plant=opts.plant,
+                          device_port=free_udp_port(), one_process=opts.one_process,
+                          realtime_priority=0 if plan.lockstep else opts.realtime_priority,
+                          expect_samples=plan.planned)
     procs: dict[str, subprocess.Popen[bytes]] = {}
-    died: dict[str, int | None] = {}  #: processes that ended before the run did
     logs: dict[str, Any] = {}
-    cpu: dict[str, float | None] = {}  #: CPU time when the loop ended (the sim's summary)
-    cpu0: dict[str, float | None] = {}  #: CPU time when the first sample arrived
-    wall: float | None = None  #: first sample to the loop's end [s]
-    t_first: float | None = None
-    status = 'incomplete'
-    t_start = time.monotonic()
+    for s in specs:
+        out: Any = None
+        if not opts.verbose:
+            out = logs[s.name] = (plan.log_dir / f'{s.name}.log').open('wb')
+        procs[s.name] = subprocess.Popen(
+            s.command(plan.params_file), stdout=out,
+            stderr=subprocess.STDOUT if out is not None else None, start_new_session=True,
+            preexec_fn=die_with_parent)
+    return procs, logs
+
+
+# ---------------------------------------------------------------------------- supervise
+@dataclass
+class Supervision:
+    """How the run went, as ``supervise`` saw it."""
+
+    status: str = 'incomplete'
+    died: dict[str, int | None] = field(default_factory=dict)
+    cpu_end: dict[str, float | None] = field(default_factory=dict)
+    cpu_first: dict[str, float | None] = field(default_factory=dict)
+    t_first: float | None = None  #: monotonic time the first sample was seen published
+    t_end: float | None = None  #: monotonic time the sim's summary appeared
+
+
+def supervise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor: Monitor,
+              t_start: float) -> Supervision:
+    """Watch the run until the sim's summary appears, a plant process dies, or it stalls."""
+    opts, err, sup = plan.opts, sys.stderr, Supervision()
+    timeout = opts.timeout or (opts.duration + 60.0 if not plan.lockstep
+                               else 30.0 + 10.0 * opts.duration)
+    last_print, last_count, last_progress = t_start, 0, t_start
     try:
-        for s in specs:
-            cmd = s.command(params_file)
-            out: Any
-            if opts.verbose:
-                out = None
-            else:
-                out = logs[s.name] = (log_dir / f'{s.name}.log').open('wb')
-            procs[s.name] = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT
-                                             if out is not None else None,
-                                             start_new_session=True,
-                                             preexec_fn=die_with_parent)
-        n_expected = int(round(opts.duration * rate)) + 1
-        last_print = t_start
-        last_count = 0
-        last_progress = t_start
         while True:
             time.sleep(0.1)
             now = time.monotonic()
-            # a node that dies is reported once; the others (and the recorder) keep running
-            # to the end of the run: the plant's watchdog takes over from a dead controller
+            if plan.summary_file.exists():
+                sup.cpu_end, sup.t_end = cpu_now(procs), now  # the loop's end: CPU stops here
+                _wait_for_monitor(plan, monitor)
+                sup.status = 'complete'
+                break
             for n, p in procs.items():
-                if n not in died and p.poll() is not None:
-                    died[n] = p.returncode
+                if n not in sup.died and p.poll() is not None:
+                    sup.died[n] = p.returncode
                     print(f'eha run: {n} died (exit code {p.returncode}); the other nodes '
                           'keep running until the end of the run', file=err)
-            if len(died) == len(procs):
-                break
-            if died.keys() & PLANT_PROCESSES and (
-                    lockstep or t_first is None or now - t_first >= opts.duration + 0.5):
-                break  # no plant, no samples: the run ends at its planned end
-            if summary_file.exists():
-                # the sim is done: the loop's CPU and wall time end here, before the waits
-                # below (they once added 2.2 s of idle processes to a 5 s run's CPU window)
-                cpu, wall = cpu_now(procs), time.monotonic() - (t_first or t_start)
-                # give the monitor a moment for the last messages.  In
-                # realtime a sample whose tick came whole periods late was never published
-                # (the summary's missed_samples): the sim's own count is what can arrive
-                published = _published(summary_file, n_expected)
-                end = now + 2.0
-                while time.monotonic() < end and not monitor.caught_up(published):
-                    time.sleep(0.05)
-                if not monitor.caught_up(published):
-                    with monitor.lock:
-                        seen, joined = monitor.truth_count, len(monitor.rows)
-                    print(f'eha run: the monitor has {joined} joined samples of {seen} seen '
-                          f'({published} published): metrics cover those only', file=err)
-                time.sleep(0.2)
-                status = 'complete'
-                break
-            count, rms = monitor.progress()
-            if count and t_first is None:
-                t_first = now
-                cpu0 = {n: cpu_seconds(p.pid) for n, p in procs.items()}
-                cpu0['eha_run'] = cpu_seconds(os.getpid())
+            if sup.died.keys() & PLANT_PROCESSES or len(sup.died) == len(procs):
+                break  # no plant, no samples
+            count = monitor.samples_published()
+            if count and sup.t_first is None:
+                sup.t_first = now
+                sup.cpu_first = cpu_now(procs)
             if count > last_count:
                 last_progress = now
             if now - last_print >= 1.0:
-                rate_now = (count - last_count) / (now - last_print)
-                rms_text = f'{rms * 1e3:.3f} mm' if rms is not None else '-'
-                print(f'eha run: {now - t_start:6.1f} s wall, t = {count / rate:7.3f} s, '
-                      f'RMS e1 {rms_text}, {rate_now:7.1f} samples/s', file=err)
+                d = monitor.diag()
+                rms = monitor.rms_so_far()
+                print(f'eha run: {now - t_start:6.1f} s wall, t = {count / plan.rate:7.3f} s, '
+                      f'{(count - last_count) / (now - last_print):7.1f} samples/s, uncovered '
+                      f'{d.get("samples_uncovered", "-")}, buffered '
+                      f'{d.get("samples_buffered", "-")}'
+                      + (f', RMS e1 {rms * 1e3:.3f} mm' if rms is not None else ''), file=err)
                 last_print, last_count = now, count
             if now - t_start > timeout:
-                status = 'timeout'
+                sup.status = 'timeout'
                 print(f'eha run: timed out after {timeout:g} s', file=err)
                 break
             if not count and now - t_start > 45.0:
-                status = 'no start'
+                sup.status = 'no start'
                 print('eha run: no sample within 45 s: the sim waits for the controller and for '
                       'every ground-truth subscriber (monitor, recorder); see the node logs in '
-                      f'{log_dir}', file=err)
+                      f'{plan.log_dir}', file=err)
                 break
             if count and now - last_progress > 15.0:
-                status = 'stalled'
+                sup.status = 'stalled'
                 print('eha run: no samples for 15 s: the loop stalled', file=err)
                 break
-        if died:
-            status = 'node failed'
+        if sup.died and sup.status != 'complete':
+            sup.status = 'node failed'
     except KeyboardInterrupt:
-        status = 'interrupted'
+        sup.status = 'interrupted'
         print('eha run: interrupted, stopping the nodes', file=err)
-    finally:
-        if wall is None:  # the run ended otherwise (a node died, timeout, interrupt)
-            cpu, wall = cpu_now(procs), time.monotonic() - (t_first or t_start)
-        stop_processes(procs)
-        for f in logs.values():
-            f.close()
-        monitor.close()
-        for sig, handler in old_handlers.items():
-            signal.signal(sig, handler)
+    if sup.t_end is None:
+        sup.cpu_end, sup.t_end = cpu_now(procs), time.monotonic()
+    return sup
 
-    codes = {n: p.returncode for n, p in procs.items()}
-    failed = {n: c for n, c in codes.items() if c != 0}
-    for n in failed:
-        print(f'eha run: {n} exited with code {codes[n]}; its log ends with:\n'
-              f'{log_tail(log_dir / f"{n}.log")}', file=err)
-    result = _metrics(monitor, values, opts.duration, rate, summary_file)
-    # the run's identity, as `eha sim --json` prints it (rate_hz above is the measured one)
+
+def _wait_for_monitor(plan: RunPlan, monitor: Monitor) -> None:
+    published = _summary(plan.summary_file).get('samples_published', plan.planned)
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end and not monitor.caught_up(published):
+        time.sleep(0.05)
+    if not monitor.caught_up(published):
+        print(f'eha run: the monitor joined {len(monitor.rows)} of {published} published '
+              'samples: metrics cover those only', file=sys.stderr)
+
+
+def _summary(path: Path) -> dict[str, Any]:
+    try:
+        out = json.loads(path.read_text(encoding='utf-8'))
+    except (OSError, ValueError):
+        return {}
+    return out if isinstance(out, dict) else {}
+
+
+# ---------------------------------------------------------------------------- summarise
+def summarise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor: Monitor,
+              sup: Supervision, t_start: float) -> dict[str, Any]:
+    """The metrics and the run's figures (after the nodes stopped)."""
+    summary = _summary(plan.summary_file)
+    values, opts = plan.values, plan.opts
+    result: dict[str, Any] = {}
+    if plan.bag is None:
+        result.update(_monitor_metrics(monitor, values, opts.duration, plan.rate))
+    else:
+        from eha_control.cli import recording
+
+        result.update(recording.finish(plan.bag, plan.params_file, sys.stderr))
+        result.update(_report_metrics(result.get('report_json')))
     sim_v, ctrl_v = values['eha_sim'], values['eha_controller']
-    result.update({'params': str(params_file), 'case': sim_v['load_case'],
-                   'delay': sim_v['command_delay'],
-                   'noise': sim_v['noise'], 'observer': ctrl_v['observer'],
-                   'seed': sim_v['seed'], 'wall_s': wall})
-    result['mode'] = opts.mode
-    result['one_process'] = opts.one_process
-    result['realtime_priority'] = 0 if lockstep else opts.realtime_priority
-    result['status'] = status
-    # CPU of each node process while samples flowed (from /proc), % of one core
-    result['cpu_percent'] = {
-        n: (100.0 * (c - (cpu0.get(n) or 0.0)) / wall if c is not None and wall > 0 else None)
-        for n, c in cpu.items()}
-    result['exit_codes'] = codes
-    result['died'] = sorted(died)  #: processes that ended before the run did
-    if bag is not None:  # --- eha_recorder (issue 4): report of the bag, paths printed
-        result.update(recording.finish(bag, params_file, err))
-    if opts.json:
-        print(json.dumps(result, indent=1))
-    rms = result.get('rms_e1_m')
-    print(f'eha run: {status}: {result.get("samples", 0)} samples, RMS e1 '
-          f'{"-" if rms is None else f"{rms * 1e3:.4f} mm"}, rate '
-          f'{result.get("rate_hz") or 0:.1f} samples/s, lost commands '
-          f'{result.get("lost_commands")}, RTT p50/p99 '
-          f'{_us(result.get("rtt_p50_s"))}/{_us(result.get("rtt_p99_s"))} us', file=err)
-    if status == 'complete' and not failed and not keep_logs:
-        shutil.rmtree(log_dir, ignore_errors=True)
-    if failed or status in ('node failed', 'timeout', 'stalled', 'incomplete', 'no start'):
-        return 1
-    if status == 'interrupted':
-        return 130
-    return 0
+    result.update({
+        'params': str(plan.params_file), 'case': sim_v['load_case'],
+        'delay': sim_v['command_delay'], 'samples_per_message': plan.timing.batch,
+        'horizon': plan.timing.horizon, 'noise': sim_v['noise'],
+        'observer': ctrl_v['observer'], 'seed': sim_v['seed'], 'mode': opts.mode,
+        'one_process': opts.one_process, 'status': sup.status,
+        'realtime_priority': 0 if plan.lockstep else opts.realtime_priority,
+        'realtime_priority_applied': summary.get('realtime_priority_applied'),
+        'samples_planned': plan.planned,
+    })
+    for key in ('samples_published', 'samples_fresh', 'samples_buffered', 'samples_uncovered',
+                'samples_idle', 'samples_safe', 'watchdog_trips', 'rate_hz', 'late_commands',
+                'commands_received', 'rtt_p50_s', 'rtt_p99_s', 'rtt_max_s', 'late_wakeups',
+                'max_wakeup_lateness_s', 'stroke_contacts', 'rejected_total'):
+        result[key] = summary.get(key)
+    first_ns = summary.get('first_publish_mono_ns')
+    result['first_sample_s'] = (first_ns * 1e-9 - t_start) if isinstance(first_ns, int) else (
+        (sup.t_first - t_start) if sup.t_first is not None else None)
+    result.update(_cpu(plan, sup, summary))
+    result['exit_codes'] = {n: p.returncode for n, p in procs.items()}
+    result['died'] = sorted(sup.died)
+    result['monitor_errors'] = monitor.errors
+    if monitor.first_error:
+        result['monitor_first_error'] = monitor.first_error
+    return result
+
+
+def _cpu(plan: RunPlan, sup: Supervision, summary: dict[str, Any]) -> dict[str, Any]:
+    """CPU of every process from the first sample to the loop's end, % of one core; the sim
+    measures its own window (it may have exited before ``eha run`` looked)."""
+    wall = (sup.t_end - sup.t_first) if sup.t_first is not None and sup.t_end else None
+    per: dict[str, float | None] = {}
+    for n, c in sup.cpu_end.items():
+        c0 = sup.cpu_first.get(n)
+        per[n] = (100.0 * (c - c0) / wall if c is not None and c0 is not None and wall
+                  and wall > 0 else None)
+    own = summary.get('cpu_percent')
+    if isinstance(own, (int, float)) and 'eha_sim' in per:
+        per['eha_sim'] = float(own)
+    known = [v for v in per.values() if v is not None]
+    return {'cpu_percent': per, 'cpu_percent_total': sum(known) if known else None,
+            'wall_s': wall}
+
+
+def _report_metrics(path: str | None) -> dict[str, Any]:
+    if not path:
+        return {'samples': 0, 'stable': False}
+    try:
+        report = json.loads(Path(path).read_text(encoding='utf-8'))
+    except (OSError, ValueError):
+        return {'samples': 0, 'stable': False}
+    keep = ('rms_e1_m', 'max_abs_e1_m', 'peak_abs_u_A', 'rms_u_A', 'saturation_s',
+            'mL_settle_s', 'mL_error_mean_N', 'mL_error_std_N', 'stable', 'samples',
+            'duration_s', 'bag_complete', 'missing_by_topic', 'recorder_lag_s')
+    return {k: report.get(k) for k in keep if k in report}
+
+
+def _monitor_metrics(monitor: Monitor, values: dict[str, dict[str, Any]], duration: float,
+                     rate: float) -> dict[str, Any]:
+    import numpy as np
+
+    from eha_control.core.metrics import compute_metrics
+
+    a = monitor.arrays()
+    if not a:
+        return {'samples': 0, 'stable': False}
+    t = a['k'] * (1.0 / rate)
+    diverged = not bool(np.all(np.isfinite(a['x1'])) and np.all(np.abs(a['x1']) < 1.0))
+    return compute_metrics(
+        t=t, x1=a['x1'], x1d=a['x1d'], u=a['u'], mL=a['mL'], mL_hat=a['mL_hat'],
+        i_max=min(values['eha_controller']['i_max'], values['eha_sim']['i_max']),
+        position_limit=values['eha_sim']['position_range'] / 2.0,
+        diverged=diverged, duration=duration)
 
 
 def _us(v: Any) -> str:
     return '-' if v is None else f'{v * 1e6:.0f}'
 
 
-def _published(summary_file: Path, planned: int) -> int:
-    """Samples the sim published (its summary's ``samples``: planned less the missed)."""
+# ---------------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> int:
+    """``eha run``: resolve, launch, supervise, summarise."""
+    opts = build_parser().parse_args(argv)
+    err = sys.stderr
     try:
-        n = json.loads(summary_file.read_text(encoding='utf-8')).get('samples')
-    except (OSError, ValueError):
-        return planned
-    return n if isinstance(n, int) and 0 <= n <= planned else planned
+        plan = resolve(opts)
+    except UsageError as exc:
+        print(f'eha run: {exc}', file=err)
+        return 2
+    t_start = time.monotonic()
+    for w in plan.warnings:
+        print(f'eha run: warning: {w}', file=err)
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if not os.environ.get('ROS_DOMAIN_ID'):
+        os.environ['ROS_DOMAIN_ID'] = str(choose_domain_id())
+    plan.domain = int(os.environ['ROS_DOMAIN_ID'])
+    keep_logs = opts.log_dir is not None
+    plan.log_dir = Path(opts.log_dir) if keep_logs else Path(tempfile.mkdtemp(prefix='eha_run_'))
+    plan.log_dir.mkdir(parents=True, exist_ok=True)
+    plan.summary_file = plan.log_dir / 'sim_summary.json'
+    plan.summary_file.unlink(missing_ok=True)
+    t = plan.timing
+    prio = 0 if plan.lockstep else opts.realtime_priority
+    print(f'eha run: {opts.mode}, plant {opts.plant}'
+          f'{" (one process)" if opts.one_process else ""}, {opts.duration:g} s, '
+          f'{t.batch} samples per message, deadline {t.delay}, horizon {t.horizon}, '
+          f'real-time priority {f"SCHED_FIFO {prio}" if prio else "off"}, params '
+          f'{plan.params_file}, ROS_DOMAIN_ID={plan.domain}, logs {plan.log_dir}', file=err)
+    if plan.bag is not None:
+        print(f'eha run: recording to {plan.bag}', file=err)
 
+    def on_term(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt  # SIGTERM/SIGHUP: stop the nodes as for Ctrl-C
 
-def _metrics(monitor: Monitor, values: dict[str, dict[str, Any]], duration: float,
-             rate: float, summary_file: Path) -> dict[str, Any]:
-    import numpy as np
-
-    from eha_control.core.metrics import compute_metrics
-
-    a = monitor.arrays()
-    out: dict[str, Any] = {}
-    if a:
-        t = a['k'] * (1.0 / rate)
-        diverged = not bool(np.all(np.isfinite(a['x1'])) and np.all(np.abs(a['x1']) < 1.0))
-        out = compute_metrics(
-            t=t, x1=a['x1'], x1d=a['x1d'], u=a['u'], mL=a['mL'], mL_hat=a['mL_hat'],
-            i_max=min(values['eha_controller']['i_max'], values['eha_sim']['i_max']),
-            position_limit=values['eha_sim']['position_range'] / 2.0,
-            diverged=diverged, duration=duration)
-    else:
-        out = {'samples': 0, 'stable': False}
+    old_handlers = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    monitor = Monitor(plan.domain, plan.rate, series=plan.bag is None)
+    gc.collect()
+    gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs: dict[str, Any] = {}
     try:
-        summary = json.loads(summary_file.read_text(encoding='utf-8'))
-    except (OSError, ValueError):
-        summary = {}
-    # samples the sim published that the metrics do not cover (start, gaps and end)
-    published = summary.get('samples')
-    n_pub = published if isinstance(published, int) else (int(a['k'][-1]) + 1 if a else 0)
-    out['monitor_missing'] = max(0, n_pub - (len(a['k']) if a else 0))
-    out['monitor_errors'] = monitor.errors
-    if monitor.first_error:
-        out['monitor_first_error'] = monitor.first_error
-    for key in ('rate_hz', 'lost_commands', 'rtt_p50_s', 'rtt_p99_s', 'rtt_max_s',
-                'missed_samples', 'late_commands'):
-        out[key] = summary.get(key)
-    out['sim_samples'] = summary.get('samples')
-    out['sim_realtime_priority_applied'] = summary.get('realtime_priority_applied')
-    return out
+        procs, logs = launch(plan, monitor)
+        sup = supervise(plan, procs, monitor, t_start)
+    except KeyboardInterrupt:
+        sup = Supervision(status='interrupted', t_end=time.monotonic())
+    finally:
+        stop_processes(procs)
+        for f in logs.values():
+            f.close()
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
+    try:
+        result = summarise(plan, procs, monitor, sup, t_start)
+    finally:
+        monitor.close()
+    failed = {n: c for n, c in result['exit_codes'].items() if c != 0}
+    for n in failed:
+        print(f'eha run: {n} exited with code {failed[n]}; its log ends with:\n'
+              f'{log_tail(plan.log_dir / f"{n}.log")}', file=err)
+    if opts.json:
+        print(json.dumps(result, indent=1))
+    rms = result.get('rms_e1_m')
+    print(f'eha run: {sup.status}: {result.get("samples_published")} of '
+          f'{result["samples_planned"]} samples published ({result.get("samples_fresh")} fresh, '
+          f'{result.get("samples_buffered")} buffered, {result.get("samples_uncovered")} '
+          f'uncovered), RMS e1 {"-" if rms is None else f"{rms * 1e3:.4f} mm"}, rate '
+          f'{result.get("rate_hz") or 0:.1f} samples/s, RTT p50/p99 '
+          f'{_us(result.get("rtt_p50_s"))}/{_us(result.get("rtt_p99_s"))} us, CPU total '
+          f'{result.get("cpu_percent_total") or 0:.0f} %', file=err)
+    if sup.status == 'complete' and not failed and not keep_logs:
+        shutil.rmtree(plan.log_dir, ignore_errors=True)
+    if failed or sup.status in ('node failed', 'timeout', 'stalled', 'incomplete', 'no start'):
+        return 1
+    if sup.status == 'interrupted':
+        return 130
+    return 0
 
 
 if __name__ == '__main__':  # pragma: no cover

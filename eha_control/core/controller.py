@@ -243,8 +243,8 @@ class Controller:
 
     def ref_times(self, n: int) -> list[float]:
         """The times [s] of the references ``plan`` needs for an ``n``-sample horizon."""
-        t0 = self.first_planned() * self.dt + self.cfg.lead_s
-        return [t0 + i * self.dt for i in range(n)]
+        first, dt, lead = self.first_planned(), self.dt, self.cfg.lead_s
+        return [(first + i) * dt + lead for i in range(n)]
 
     @property
     def pending(self) -> list[Any]:
@@ -288,9 +288,10 @@ class Controller:
             x1, x2, x3 = advance(x1, x2, x3, theta * get(k + i, zero), 0.0, mb, ma)
         return (x1, x2, x3)
 
-    def observe(self, y1: Any, y2: Any, y3: Any) -> None:
-        """One measured sample (the next one): the load observer and the flow estimator."""
-        k = self.k = self.k + 1
+    def observe(self, y1: Any, y2: Any, y3: Any, k: int | None = None) -> None:
+        """One measured sample, the next one or sample ``k`` (after samples that never came:
+        the estimators step over the gap): the load observer and the flow estimator."""
+        k = self.k = self.k + 1 if k is None or k <= self.k else k
         if self._observe:
             self.mL_hat = self.observer.update(y1, y2, y3)
         flow = self.flow

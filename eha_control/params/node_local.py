@@ -45,14 +45,18 @@ SIM_RUN_EXTRAS = (
           "at the end of the run and at exit ('': do not write)"),
     Extra('wait_for_subscribers', 0, 'wait for this many sim/ground_truth subscriptions '
           '(monitor, recorder) before publishing sample 0', 0, 100),
+    Extra('joint_states_rate', 50.0, 'publish the newest sample on joint_states (for RViz, '
+          'robot_state_publisher, PlotJuggler) at this rate [Hz], rounded to whole messages '
+          'of samples (0: never)', 0.0, 1000.0),
 )
 #: node parameters of the safety layer: (name, default, description, lo, hi); the plant
 #: nodes declare them (``eha_sim.ros.sim_node.EXTRAS``), the README ("Bring up your own actuator") explains them
 SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
-    ('command_timeout', 0.005, 'command watchdog [s]: no valid valve_command received for '
-     'this long (steady clock) -> safe_current, latched until a command answers a sample '
-     'published at or after the trip', 1.0e-4, 10.0),
-    ('safe_current', 0.0, 'current held while the watchdog is tripped [A] (|.| <= i_max)',
+    ('command_timeout', 0.01, 'command watchdog [s]: a horizon received longer ago than '
+     'this (the device clock) covers no sample; a sample no horizon covers gets '
+     'safe_current, latched until a command answers a sample at or after the trip',
+     1.0e-4, 10.0),
+    ('safe_current', 0.0, 'current of a sample the watchdog holds [A] (|.| <= i_max)',
      -1.0, 1.0),
     ('position_min', -0.045, 'position soft limit [m]: at or below it a current driving '
      'further out (u < 0) is refused', -10.0, 10.0),
@@ -60,8 +64,9 @@ SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
      'further out (u > 0) is refused', -10.0, 10.0),
     ('velocity_limit', 0.5, 'velocity limit [m/s]: beyond it a current in the direction of '
      'motion is refused', 1.0e-6, 100.0),
-    ('max_command_age', 0.02, 'a valve_command stamped more than this before the newest '
-     'sample (realtime: or before now) is rejected as stale [s]', 1.0e-4, 10.0),
+    ('max_command_age', 0.02, 'a valve_command answering a sample more than this before '
+     'the newest published one is rejected as stale [s] (judged by sample index, not by '
+     'another host\'s clock)', 1.0e-4, 10.0),
     ('fault_holdoff', 0.5, 'after a driver fault the current stays 0 until no fault was '
      'reported for this long [s]', 0.0, 60.0),
 )
@@ -81,12 +86,13 @@ DRIVER_EXTRAS = (
 )
 
 CONTROLLER_EXTRAS = (
-    Extra('state_timeout', 0.02, 'realtime: a joint_states sample older than this is rejected '
-          'as stale, and no valid one for this long is a lost state (reported) [s]',
-          1.0e-3, 10.0),
-    Extra('max_future', 0.05, 'realtime: a joint_states stamp more than this ahead of the node '
-          'clock is rejected [s]', 0.0, 10.0),
-    Extra('wait_for_subscribers', 0, 'answer no joint_states sample until this many '
+    Extra('state_timeout', 0.02, 'realtime: no valid joint_state_series message received for '
+          'this long (this host\'s clock) is a lost state (reported) [s]', 1.0e-3, 10.0),
+    Extra('clock_tolerance', 1.0, 'realtime: a joint_state_series or reference stamp further '
+          'than this from this node\'s clock is refused (hosts whose clocks disagree by more '
+          'are misconfigured); nothing else compares another host\'s stamps with this clock '
+          '[s]', 1.0e-3, 1.0e6),
+    Extra('wait_for_subscribers', 0, 'answer no joint_state_series message until this many '
           'controller_state subscriptions (monitor, recorder) have matched, so they record '
           'the run from its first command (the sim waits likewise for sim/ground_truth)',
           0, 100),

@@ -1,4 +1,12 @@
-"""``eha run``'s in-process monitor node: joins ``sim/ground_truth`` and ``controller_state``."""
+"""``eha run``'s in-process monitor node: progress from ``/diagnostics``, optionally the run.
+
+The monitor takes no per-sample subscription.  It always reads the plant's ``/diagnostics``
+(1 Hz: the samples published, the sources of their currents) for the progress lines.  When
+``eha run`` records no bag (``--no-record``), it also joins ``sim/ground_truth`` and
+``controller_state`` (messages of samples, raw CDR) by sample stamp for the run's metrics;
+with a bag, the metrics come from the bag's report instead, and the monitor costs the loop
+almost nothing.
+"""
 
 from __future__ import annotations
 
@@ -8,15 +16,15 @@ import time
 from typing import Any
 
 from eha_msgs_py import cdr
-from eha_msgs_py import contract as C
+from eha_msgs_py import contract
 
 __all__ = ['Monitor']
 
 
 class Monitor:
-    """In-process listener: joins ``sim/ground_truth`` and ``controller_state`` by stamp."""
+    """A node in its own context and thread (see the module doc)."""
 
-    def __init__(self, domain: int, rate_hz: float) -> None:
+    def __init__(self, domain: int, rate_hz: float, *, series: bool) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
@@ -28,38 +36,46 @@ class Monitor:
                    signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('eha_run_monitor', context=self.context)
         self.lock = threading.Lock()
+        self.plant_diag: dict[str, str] = {}  #: the plant's newest /diagnostics values
         self.truth: dict[int, tuple[float, float]] = {}  #: stamp -> (x1, mL), unjoined
         self.ctrl: dict[int, tuple[float, float, float]] = {}  #: stamp -> (x1d, u, mL_hat)
         self.rows: list[tuple[int, float, float, float, float, float]] = []
-        self.truth_count = 0  #: distinct samples (a re-published sample counts once)
+        self.truth_count = 0
+        self.truth_first: int | None = None
         self.truth_last: int | None = None
         self.joined_last: int | None = None
-        self.first_stamp: int | None = None
-        self.sum_sq = 0.0
-        self.n_sq = 0
-        # controller_state first; sim/ground_truth only once that one has matched the
-        # controller: the sim starts when it sees our ground-truth subscription, so by then
-        # both are matched and no sample of either topic is missed (volatile durability).
-        # raw subscriptions: the values are read straight from the CDR bytes (about half the
-        # receive cost of building Python messages, and this process shares the 2 cores)
-        gt = [n for n, _ in C.GROUND_TRUTH_SIGNALS]
-        cs = [n for n, _ in C.CONTROLLER_SIGNALS]
+        self.errors = 0
+        self.first_error: str | None = None
+        self.series = series
+        self._diag_sub = self.node.create_subscription(
+            contract.DIAGNOSTICS.type, contract.DIAGNOSTICS.name, self._on_diag,
+            contract.DIAGNOSTICS.qos())
+        gt = [n for n, _ in contract.GROUND_TRUTH_SIGNALS]
+        cs = [n for n, _ in contract.CONTROLLER_SIGNALS]
         self._i_x1, self._i_mL = gt.index('x1'), gt.index('mL')
         self._i_x1d, self._i_u, self._i_mL_hat = cs.index('x1d'), cs.index('u'), cs.index('mL_hat')
-        self._ctrl_sub = self.node.create_subscription(
-            C.CONTROLLER_STATE.type, C.CONTROLLER_STATE.name, self._on_ctrl,
-            C.CONTROLLER_STATE.qos(), raw=True)
+        self._ctrl_sub: Any = None
         self._truth_sub: Any = None
         self._matched_at: float | None = None
-        self.truth_first: int | None = None
-        self._arm_timer = self.node.create_timer(0.02, self._arm)
+        self._arm_timer = None
+        if series:
+            # controller_state first; sim/ground_truth only once that one has matched the
+            # controller: the sim starts when it sees our ground-truth subscription, so by
+            # then both are matched and no sample of either topic is missed
+            self._ctrl_sub = self.node.create_subscription(
+                contract.CONTROLLER_STATE.type, contract.CONTROLLER_STATE.name, self._on_ctrl,
+                contract.CONTROLLER_STATE.qos(), raw=True)
+            self._arm_timer = self.node.create_timer(0.02, self._arm)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = False
-        self.errors = 0
-        self.first_error: str | None = None
         self.thread = threading.Thread(target=self._spin, name='eha-run-monitor', daemon=True)
         self.thread.start()
+
+    @property
+    def watchers(self) -> int:
+        """The ``sim/ground_truth`` and ``controller_state`` subscriptions it makes."""
+        return 1 if self.series else 0
 
     def _arm(self) -> None:
         if self._truth_sub is not None:
@@ -67,14 +83,13 @@ class Monitor:
         if self._ctrl_sub.get_publisher_count() < 1:
             self._matched_at = None
             return
-        # our side has matched; give the controller's side (its own discovery of us) time
-        now = time.monotonic()
+        now = time.monotonic()  # our side has matched; give the controller's side time
         if self._matched_at is None:
             self._matched_at = now
         if now - self._matched_at >= 0.5:
             self._truth_sub = self.node.create_subscription(
-                C.GROUND_TRUTH.type, C.GROUND_TRUTH.name, self._on_truth, C.GROUND_TRUTH.qos(),
-                raw=True)
+                contract.GROUND_TRUTH.type, contract.GROUND_TRUTH.name, self._on_truth,
+                contract.GROUND_TRUTH.qos(), raw=True)
             self._arm_timer.cancel()
 
     def _spin(self) -> None:
@@ -86,54 +101,68 @@ class Monitor:
                 if self.first_error is None:
                     self.first_error = repr(exc)
 
+    def _on_diag(self, msg: Any) -> None:
+        for st in msg.status:
+            if st.hardware_id == 'eha_sim':
+                with self.lock:
+                    self.plant_diag = {kv.key: kv.value for kv in st.values}
+
     def _join(self, stamp: int, x1: float, mL: float, x1d: float, u: float, mL_hat: float
               ) -> None:
-        if self.first_stamp is None:
-            self.first_stamp = self.truth_first if self.truth_first is not None else stamp
         self.rows.append((stamp, x1, x1d, u, mL, mL_hat))
         if self.joined_last is None or stamp > self.joined_last:
             self.joined_last = stamp
-        if (stamp - self.first_stamp) >= 0.1e9:
-            e = x1 - x1d
-            self.sum_sq += e * e
-            self.n_sq += 1
 
     def _on_truth(self, data: bytes) -> None:
-        stamp, p = cdr.read_signals_cdr(data)
-        x1, mL = p[self._i_x1], p[self._i_mL]
+        _names, points = cdr.read_signal_series_cdr(data, contract.GROUND_TRUTH.name)
         with self.lock:
-            if self.truth_last is None or stamp > self.truth_last:
-                self.truth_count += 1
-                self.truth_last = stamp
-                if self.truth_first is None:
-                    self.truth_first = stamp
-            c = self.ctrl.pop(stamp, None)
-            if c is None:
-                self.truth[stamp] = (x1, mL)
-            else:
-                self._join(stamp, x1, mL, *c)
+            for stamp, p in points:
+                x1, mL = p[self._i_x1], p[self._i_mL]
+                if self.truth_last is None or stamp > self.truth_last:
+                    self.truth_count += 1
+                    self.truth_last = stamp
+                    if self.truth_first is None:
+                        self.truth_first = stamp
+                c = self.ctrl.pop(stamp, None)
+                if c is None:
+                    self.truth[stamp] = (x1, mL)
+                else:
+                    self._join(stamp, x1, mL, *c)
 
     def _on_ctrl(self, data: bytes) -> None:
-        stamp, p = cdr.read_signals_cdr(data)
-        c = (p[self._i_x1d], p[self._i_u], p[self._i_mL_hat])
+        _names, points = cdr.read_signal_series_cdr(data, contract.CONTROLLER_STATE.name)
         with self.lock:
-            t = self.truth.pop(stamp, None)
-            if t is None:
-                self.ctrl[stamp] = c
-            else:
-                self._join(stamp, t[0], t[1], *c)
+            for stamp, p in points:
+                c = (p[self._i_x1d], p[self._i_u], p[self._i_mL_hat])
+                t = self.truth.pop(stamp, None)
+                if t is None:
+                    self.ctrl[stamp] = c
+                else:
+                    self._join(stamp, t[0], t[1], *c)
 
-    def progress(self) -> tuple[int, float | None]:
+    def samples_published(self) -> int:
+        """The plant's published samples, from its newest ``/diagnostics``."""
         with self.lock:
-            rms = math.sqrt(self.sum_sq / self.n_sq) if self.n_sq else None
-            return self.truth_count, rms
+            v = self.plant_diag.get('samples_published')
+        try:
+            return int(v) if v is not None else 0
+        except ValueError:
+            return 0
+
+    def diag(self) -> dict[str, str]:
+        """The plant's newest ``/diagnostics`` values."""
+        with self.lock:
+            return dict(self.plant_diag)
 
     def caught_up(self, n: int) -> bool:
-        """``n`` samples seen and the newest one joined with its controller_state."""
+        """Series mode: ``n`` samples seen and the newest one joined (else: always)."""
+        if not self.series:
+            return True
         with self.lock:
             return self.truth_count >= n and self.joined_last == self.truth_last
 
     def arrays(self) -> dict[str, Any]:
+        """The joined samples (series mode) as arrays, k = sample index from the first."""
         import numpy as np
 
         with self.lock:
@@ -146,7 +175,17 @@ class Monitor:
         return {'k': k, 'x1': a[:, 1], 'x1d': a[:, 2], 'u': a[:, 3], 'mL': a[:, 4],
                 'mL_hat': a[:, 5]}
 
+    def rms_so_far(self) -> float | None:
+        """Series mode: RMS e1 over the joined samples from 0.1 s on."""
+        with self.lock:
+            if not self.rows or self.truth_first is None:
+                return None
+            t0 = self.truth_first + 100_000_000
+            e = [r[1] - r[2] for r in self.rows if r[0] >= t0]
+        return math.sqrt(sum(v * v for v in e) / len(e)) if e else None
+
     def close(self) -> None:
+        """Stop the thread and the node."""
         import rclpy
 
         self._stop = True

@@ -4,22 +4,21 @@ Each ``reference`` message carries ``preview`` points (x1d and three derivatives
 grid, from its stamp on: point i is at stamp + i / rate.
 
 * realtime (``use_sim_time: false``): the profile's t = 0 is the stamp of the first
-  ``joint_states`` sample (so plant and reference share one timeline and one grid); from then
+  ``joint_state_series`` sample (so plant and reference share one timeline and one grid); from then
   a wall-clock timer at ``rate_hz`` publishes the preview that starts at the current sample,
   every ``publish_every`` samples (default ``preview // 2``, see below).
-* lockstep (``use_sim_time: true``): t = 0 is sim time 0 and ``/clock`` ticks drive the
-  stream: the preview from tick j is published when j has advanced by ``publish_every``
-  samples since the last one, and again when a tick is re-published (the sim's start-up
-  handshake).
+* lockstep (``use_sim_time: true``): t = 0 is sim time 0 and ``/clock`` ticks (one per
+  message of samples) drive the stream: the preview from tick j is published when j has
+  advanced by ``publish_every`` samples since the last one, and again when a tick is
+  re-published (the sim's start-up handshake).
 
 Every sample of the timeline is covered at the rate either way; ``publish_every`` only says
-how often a fresh preview goes out.  The default, ``preview // 2``, is a CPU decision: a
-20-point ``JointTrajectory`` costs ~40 us to publish and ~130 us to deserialise in rclpy, so
-one per sample costs ~30 % of a core in this node and ~15 % in the controller (measured on
-the 2-core target), which is what a 3-process 1 kHz loop cannot spare; ``publish_every: 1``
-restores one message per sample.  The controller therefore always finds its point on the grid as
-  long as ``delay_comp + lead_s * rate <= preview - preview // 2 + 1`` (it waits, and says
-  so, otherwise).
+how often a fresh preview goes out (default ``preview // 2``: a CPU decision).  The
+controller's horizon needs the points from its newest sample + ``delay_comp`` on, for
+``horizon`` samples (and ``lead_s``): it finds them on the grid while
+``delay_comp + horizon + lead_s * rate + publish_every + samples_per_message <= preview``
+(it waits, and says so, otherwise).  The previews go out as bytes from a precompiled CDR
+writer (``eha_msgs_py.cdr.TrajectoryCdr``).
 """
 
 from __future__ import annotations
@@ -28,16 +27,15 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from builtin_interfaces.msg import Duration
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from trajectory_msgs.msg import JointTrajectoryPoint
 
-from eha_control import params as P
+from eha_control import params
 from eha_control.params.node_local import REFERENCE_EXTRAS
 from eha_control.ros.parameters import declare_extras, declare_schema, guard_live_changes
 from eha_control.ros.runtime import diagnostic_array, run_node, take_clock
-from eha_msgs_py import contract as C
+from eha_msgs_py import cdr
+from eha_msgs_py import contract
 
 __all__ = ['ReferenceNode', 'main']
 
@@ -54,18 +52,18 @@ class ReferenceNode(Node):
         self.exit_code = 0
         v = self.values
         self.joint = v['joint_name']
-        self.reference = P.reference_from(v)
+        self.reference = params.reference_from(v)
         self.dt = 1.0 / v['rate_hz']
         self.dt_ns = round(1e9 / v['rate_hz'])
         self.epoch_ns: int | None = 0 if self.lockstep else None
         self.last_j = -1
         guard_live_changes(self, SECTION, self._apply)
-        self.pub = self.create_publisher(C.REFERENCE.type, C.REFERENCE.name,
-                                         C.REFERENCE.writer_qos())
+        self.pub = self.create_publisher(contract.REFERENCE.type, contract.REFERENCE.name,
+                                         contract.REFERENCE.writer_qos())
         self._alloc(v['preview'])
         self.published = 0
-        self.pub_diag = self.create_publisher(C.DIAGNOSTICS.type, C.DIAGNOSTICS.name,
-                                              C.DIAGNOSTICS.qos())
+        self.pub_diag = self.create_publisher(contract.DIAGNOSTICS.type, contract.DIAGNOSTICS.name,
+                                              contract.DIAGNOSTICS.qos())
         self._diag_timer = self.create_timer(
             1.0, lambda: self.pub_diag.publish(diagnostic_array(
                 self, 'streaming' if self.published else 'waiting for the first sample',
@@ -78,51 +76,44 @@ class ReferenceNode(Node):
             # one /clock reader, not two: the time source's own subscription is replaced by
             # this one, which also sets the node clock (rclpy 7.1.6 has no public switch)
             self._set_clock = take_clock(self)
-            self.sub_clock = self.create_subscription(C.CLOCK.type, C.CLOCK.name,
-                                                      self._on_clock, C.CLOCK.qos())
+            self.sub_clock = self.create_subscription(contract.CLOCK.type, contract.CLOCK.name,
+                                                      self._on_clock, contract.CLOCK.qos())
         else:
-            self.sub_first = self.create_subscription(C.JOINT_STATES.type,
-                                                      C.JOINT_STATES.name, self._on_first,
-                                                      C.JOINT_STATES.qos())
+            self.sub_first = self.create_subscription(
+                contract.JOINT_STATE_SERIES.type, contract.JOINT_STATE_SERIES.name,
+                self._on_first, contract.JOINT_STATE_SERIES.qos(), raw=True)
         self.get_logger().info(
             f'{"lockstep" if self.lockstep else "realtime"}: profile {v["profile"]}, '
             f'{v["preview"]} points per message at {v["rate_hz"]:g} Hz')
 
     def _alloc(self, preview: int) -> None:
-        msg = C.JointTrajectory()
-        msg.joint_names = [self.joint]
-        pts = []
-        for i in range(preview):
-            pt = JointTrajectoryPoint()
-            off = i * self.dt_ns
-            pt.time_from_start = Duration(sec=off // 1_000_000_000, nanosec=off % 1_000_000_000)
-            pts.append(pt)
-        msg.points = pts
-        self._msg = msg
-        self._pts = pts
+        self._writer = cdr.TrajectoryCdr([self.joint], (1, 1, 1, 1), preview)
+        self._offsets = [i * self.dt_ns for i in range(preview)]
+        self.preview = preview
 
     def _apply(self, changed: dict[str, Any]) -> None:
         self.values.update(changed)
-        self.reference = P.reference_from(self.values)
+        self.reference = params.reference_from(self.values)
         if 'preview' in changed:
             self._alloc(self.values['preview'])
         self.get_logger().info(f'parameters changed: {changed}')
 
-    def _on_first(self, msg: Any) -> None:
+    def _on_first(self, data: bytes) -> None:
         if self.epoch_ns is not None:
             return
         try:  # the profile's t = 0: only from a valid, current sample
-            stamp = C.read_state(msg, self.values['joint_name'])[0]
-            C.check_stamp(stamp, self.get_clock().now().nanoseconds, C.JOINT_STATES.name,
-                          max_age_ns=1_000_000_000, future_ns=1_000_000_000)
-        except C.ContractError as exc:
+            stamp = cdr.read_state_series_cdr(data, self.values['joint_name'])[0][0]
+            contract.check_stamp(stamp, self.get_clock().now().nanoseconds,
+                                 contract.JOINT_STATE_SERIES.name,
+                                 max_age_ns=1_000_000_000, future_ns=1_000_000_000)
+        except contract.ContractError as exc:
             self.rejected = getattr(self, 'rejected', 0) + 1
             if self.rejected <= 10 or self.rejected % 1000 == 0:  # (only until the first)
-                self.get_logger().warning(f'rejected joint_states ({self.rejected} so far): '
-                                          f'{exc}')
+                self.get_logger().warning(f'rejected joint_state_series ({self.rejected} so '
+                                          f'far): {exc}')
             return
         self.epoch_ns = stamp
-        self.get_logger().info(f'profile t = 0 at the first joint_states sample '
+        self.get_logger().info(f'profile t = 0 at the first joint_state_series sample '
                                f'({self.epoch_ns * 1e-9:.6f} s)')
         self.publish_from(0)
         # one timer per stride (not per sample): the preview's start is taken from the clock
@@ -132,8 +123,8 @@ class ReferenceNode(Node):
     def stride(self) -> int:
         n = self.extra['publish_every']
         if n <= 0:
-            n = max(1, len(self._pts) // 2)
-        return min(n, len(self._pts))
+            n = max(1, self.preview // 2)
+        return min(n, self.preview)
 
     def _on_tick(self) -> None:
         if self.sub_first is not None:  # not from its own callback (EventsExecutor)
@@ -145,21 +136,18 @@ class ReferenceNode(Node):
 
     def _on_clock(self, msg: Any) -> None:
         self._set_clock(msg)
-        j = C.time_to_ns(msg.clock) // self.dt_ns
+        j = contract.time_to_ns(msg.clock) // self.dt_ns
         if self.last_j < 0 or j == self.last_j or j >= self.last_j + self.stride:
             self.publish_from(j)
 
     def publish_from(self, j: int) -> None:
         """Publish the preview whose first point is sample ``j``."""
         sample, dt = self.reference.sample, self.dt
-        for i, pt in enumerate(self._pts):
-            r0, r1, r2, r3 = sample((j + i) * dt)
-            pt.positions = [r0]
-            pt.velocities = [r1]
-            pt.accelerations = [r2]
-            pt.effort = [r3]
-        self._msg.header.stamp = C.ns_to_time((self.epoch_ns or 0) + j * self.dt_ns)
-        self.pub.publish(self._msg)
+        values: list[float] = []
+        for i in range(self.preview):
+            values += sample((j + i) * dt)
+        self.pub.publish(self._writer.pack((self.epoch_ns or 0) + j * self.dt_ns, values,
+                                           self._offsets))
         self.published += 1
         self.last_j = j
 

@@ -1,0 +1,196 @@
+"""The plant node's bookkeeping, pure: sample clock, messages of samples, command admission.
+
+``eha_sim.ros.sim_node.PlantNode`` (the sim and every hardware driver) only translates
+messages and timers; the decisions are here and unit-tested without ROS:
+
+* the **sample clock**: sample k is stamped ``epoch_ns + k dt``; the run ends after
+  ``n_samples`` (0: never);
+* **messages of samples**: ``add(reading)`` collects the device's samples and hands back a
+  full message (``samples_per_message`` of them, the run's last one possibly fewer) when its
+  newest sample is in;
+* **command admission**: ``admit(answered_ns, points, rx_ns)`` turns a ``valve_command`` into
+  a ``Horizon`` of sample indices, or names why it is refused: off the sample grid, for a
+  sample not yet published (``future``), answering a sample more than ``max_age`` samples
+  behind the newest published (``stale``: judged by sequence, never by another host's clock),
+  or not one current per consecutive sample after the one it answers (``malformed``);
+* **round trip**: a command's receipt time minus the publication time of the message whose
+  newest sample it answers, both on this host's monotonic clock;
+* **lockstep**: ``ready(k)``: sample k may be integrated once the command due for it (the one
+  answering the newest message e with e + delay <= k) has arrived.
+"""
+
+from __future__ import annotations
+
+from array import array
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from eha_sim.driver import Reading
+from eha_sim.horizon import Horizon, due_sample
+
+__all__ = ['PlantLoop', 'PlantTiming', 'RttHistogram']
+
+
+class RttHistogram:
+    """Round-trip times in 1 us bins up to 100 ms (plus overflow): O(1) memory, percentiles."""
+
+    BIN_NS = 1000
+    BINS = 100_000
+
+    def __init__(self) -> None:
+        self.counts = array('q', bytes(8 * (self.BINS + 1)))
+        self.n = 0
+        self.max_ns = 0
+
+    def add(self, ns: int) -> None:
+        """One round trip [ns]."""
+        i = max(0, ns) // self.BIN_NS
+        self.counts[i if i < self.BINS else self.BINS] += 1
+        self.n += 1
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def percentile(self, q: float) -> float | None:
+        """q-quantile [s] (upper edge of its bin), None without samples."""
+        if self.n == 0:
+            return None
+        import numpy as np
+
+        cum = np.cumsum(np.frombuffer(self.counts, dtype=np.int64))
+        i = int(np.searchsorted(cum, q * self.n))
+        if i >= self.BINS:  # the overflow bin: all we know is the maximum
+            return self.max_ns * 1e-9
+        return min((i + 1) * self.BIN_NS, self.max_ns) * 1e-9
+
+
+@dataclass(frozen=True)
+class PlantTiming:
+    """The plant side's loop timing."""
+
+    dt_ns: int  #: sample period [ns]
+    batch: int = 1  #: samples per message
+    delay: int = 1  #: command deadline [samples]
+    n_samples: int = 0  #: samples in the run (0: until shut down)
+    max_age: int = 20  #: a command answering a sample this many behind the newest is stale
+
+
+class PlantLoop:
+    """Sample clock, messages of samples, command admission and the run's statistics."""
+
+    def __init__(self, timing: PlantTiming, epoch_ns: int = 0) -> None:
+        self.timing = timing
+        self.epoch_ns = epoch_ns
+        self.rows: list[Reading] = []  #: the samples of the message being filled
+        self.published = -1  #: newest sample published
+        self.messages = 0
+        self.samples_published = 0
+        self.newest_answered = -1  #: newest sample a command admitted answers
+        self._pub_ns = array('q', bytes(8 * 4096))  #: publication time by sample % 4096
+        self.rtt = RttHistogram()
+        self.commands = 0  #: admitted commands
+        self.late_commands = 0  #: admitted after the time of their first sample
+        self.first_pub_ns: int | None = None
+        self._first_k = 0
+        self.last_pub_ns: int | None = None
+
+    # -- the sample clock --------------------------------------------------------------
+    def stamp(self, k: int) -> int:
+        """The stamp of sample ``k`` [ns]."""
+        return self.epoch_ns + k * self.timing.dt_ns
+
+    def last_sample(self) -> int | None:
+        """The run's last sample, None for a run without end."""
+        n = self.timing.n_samples
+        return n - 1 if n else None
+
+    @property
+    def done(self) -> bool:
+        """Every sample of the run is published."""
+        last = self.last_sample()
+        return last is not None and self.published >= last
+
+    def due(self, elapsed_ns: int, tolerance_ns: int = 0) -> int:
+        """The newest sample whose time has come ``elapsed_ns`` after the epoch (allowing a
+        timer that fires ``tolerance_ns`` early), capped at the run's last sample."""
+        k = (elapsed_ns + tolerance_ns) // self.timing.dt_ns
+        last = self.last_sample()
+        return k if last is None else min(k, last)
+
+    def ready(self, k: int) -> bool:
+        """Lockstep: the command due for sample ``k`` has arrived (or none is due yet)."""
+        e = due_sample(k, self.timing.delay, self.timing.batch)
+        return e < 0 or self.newest_answered >= e
+
+    # -- messages of samples -----------------------------------------------------------
+    def add(self, r: Reading) -> list[Reading] | None:
+        """Take the device's next sample; a full message's samples once its newest is in."""
+        rows = self.rows
+        rows.append(r)
+        last = self.last_sample()
+        if (r.k + 1) % self.timing.batch and r.k != last:
+            return None
+        self.rows = []
+        return rows
+
+    def published_message(self, rows: Sequence[Reading], now_ns: int) -> None:
+        """The message holding ``rows`` went out at ``now_ns`` (monotonic)."""
+        k = rows[-1].k
+        self.published = k
+        self._pub_ns[k % 4096] = now_ns
+        self.messages += 1
+        self.samples_published += len(rows)
+        if self.first_pub_ns is None:
+            self.first_pub_ns, self._first_k = now_ns, k
+        self.last_pub_ns = now_ns
+
+    # -- commands ------------------------------------------------------------------------
+    def admit(self, answered_ns: int, points: Sequence[tuple[int, float]], rx_ns: int,
+              now_sample_ns: int | None = None) -> Horizon | str:
+        """The command as a ``Horizon`` of sample indices, or why it is refused (see the
+        module doc).  ``points`` = [(sample stamp_ns, current)]; ``now_sample_ns``, in
+        realtime, the time of the newest due sample on the sample clock (a command whose
+        first sample is already past it is late, still admitted: its later elements count)."""
+        dt, epoch = self.timing.dt_ns, self.epoch_ns
+        j, rem = divmod(answered_ns - epoch, dt)
+        if rem or j < 0:
+            return 'off_grid'
+        if j > self.published:
+            return 'future'
+        if j < self.published - self.timing.max_age:
+            return 'stale'
+        if j <= self.newest_answered:
+            return 'duplicate'
+        first, rem = divmod(points[0][0] - epoch, dt) if points else (0, 1)
+        if rem or first <= j or any(t != epoch + (first + i) * dt
+                                    for i, (t, _u) in enumerate(points)):
+            return 'malformed'
+        self.newest_answered = j
+        self.commands += 1
+        if j > self.published - 4096:
+            self.rtt.add(rx_ns - self._pub_ns[j % 4096])
+        if now_sample_ns is not None and points[0][0] < now_sample_ns:
+            self.late_commands += 1
+        return Horizon(j, first, tuple(u for _t, u in points), rx_ns)
+
+    def summary(self) -> dict[str, Any]:
+        """The run's figures (the summary file, ``/diagnostics``)."""
+        wall = ((self.last_pub_ns - self.first_pub_ns) * 1e-9
+                if self.first_pub_ns is not None and self.last_pub_ns is not None else 0.0)
+        n = self.samples_published
+        return {
+            'samples_planned': self.timing.n_samples or None,
+            'samples_published': n,
+            'samples': n,
+            'messages': self.messages,
+            'last_sample': self.published,
+            'samples_per_message': self.timing.batch,
+            'wall_s': wall,
+            'rate_hz': (self.published - self._first_k) / wall if wall > 0 else None,
+            'commands_received': self.commands,
+            'late_commands': self.late_commands,
+            'rtt_p50_s': self.rtt.percentile(0.50),
+            'rtt_p99_s': self.rtt.percentile(0.99),
+            'rtt_max_s': self.rtt.max_ns * 1e-9 if self.rtt.n else None,
+            'done': self.done,
+        }
