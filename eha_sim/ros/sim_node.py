@@ -56,7 +56,7 @@ from eha_msgs_py import cdr
 from eha_msgs_py import contract
 from eha_sim.config import plant_config
 from eha_sim.driver import Driver, DriverError, Reading, SimDriver
-from eha_sim.horizon import SOURCES, HorizonBuffer
+from eha_sim.horizon import SOURCES, UNCOVERED, HorizonBuffer
 from eha_sim.plant_loop import PlantLoop, PlantTiming
 from eha_sim.safety import SafetyConfig, SafetyLayer
 
@@ -129,6 +129,8 @@ class PlantNode(Node):
         self._summary_written = False
         self._last_reading: Reading | None = None
         self.fault_samples = 0
+        self.source_counts = [0] * len(SOURCES)  #: samples by where their current came from
+        self.watchdog_trips = 0
         self._cpu_first: float | None = None
         self._cpu_end: float | None = None
         self._end_ns: int | None = None
@@ -330,7 +332,17 @@ class PlantNode(Node):
 
     def _process(self, until: int) -> None:
         """The device's samples up to ``until``: publish every message they complete."""
+        counts = self.source_counts
         for r in self._read(until):
+            counts[r.source] += 1
+            if r.source == UNCOVERED and (self._last_reading is None
+                                          or self._last_reading.source != UNCOVERED):
+                self.watchdog_trips += 1
+                if self.throttle('watchdog'):
+                    self.get_logger().warning(
+                        f'watchdog: no fresh command covers sample {r.k}: '
+                        f'{self.extra["safe_current"]:g} A until a command answers it or a '
+                        'later one')
             self._last_reading = r
             rows = self.loop.add(r)
             if rows is not None:
@@ -465,8 +477,13 @@ class PlantNode(Node):
         return 100.0 * (end_cpu - self._cpu_first) / wall if wall > 0 else None
 
     def device_summary(self) -> dict[str, Any]:
-        """The device's counts by source and its watchdog (the sim's own device here)."""
-        return self.device.summary()
+        """The samples by the source of their current (as the device reported them), and
+        the watchdog's trips."""
+        out: dict[str, Any] = {f'samples_{name}': n
+                               for name, n in zip(SOURCES, self.source_counts)}
+        out['watchdog_trips'] = self.watchdog_trips
+        out['stale_after_trip'] = self.device.stale_after_trip
+        return out
 
     def _write_summary(self) -> None:
         path = self.extra['summary_file']
@@ -509,7 +526,8 @@ class PlantNode(Node):
         if state == 'fault':
             st.level = DiagnosticStatus.ERROR
             st.message = f'driver fault: {self.safety.fault_text}'
-        elif state == 'estop' or self.device.tripped:
+        elif state == 'estop' or (self._last_reading is not None
+                                  and self._last_reading.source == UNCOVERED):
             st.level = max(st.level, DiagnosticStatus.WARN)
             st.message = f'{message}; {"estop" if state == "estop" else "watchdog"}'
         self.pub_diag.publish(arr)
