@@ -229,3 +229,22 @@ class Listener:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def series_points(msgs: Iterable[Any]) -> dict[int, tuple[float, ...]]:
+    """{sample stamp_ns: positions} of received series messages (``JointTrajectory``: the
+    contract's observation topics), the first copy of each sample."""
+    out: dict[int, tuple[float, ...]] = {}
+    for m in msgs:
+        base = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        for p in m.points:
+            t = base + p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec
+            out.setdefault(t, tuple(p.positions))
+    return out
+
+
+def has_sample(stamp_ns: int) -> Any:
+    """A ``Listener.wait_until`` predicate: a series message holds the sample ``stamp_ns``."""
+    def pred(msgs: list[Any]) -> bool:
+        return stamp_ns in series_points(msgs[-3:]) or stamp_ns in series_points(msgs)
+    return pred

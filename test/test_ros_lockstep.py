@@ -1,5 +1,6 @@
-"""Lockstep mode: a ROS run with a seed equals ``offline.simulate(params, T, delay=1)`` with
-the same seed and parameters — the sim's ground-truth x1 within 1e-9 m at every sample."""
+"""Lockstep mode: a ROS run with a seed equals ``offline.simulate`` with the same seed,
+parameters and loop timing (samples per message, deadline, horizon) — the sim's ground-truth
+x1 within 1e-9 m at every sample, and the currents the controller planned."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd,
-                      params_with, ros_env, start_nodes, stop_all, write_params)
+from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd, has_sample,
+                      params_with, ros_env, series_points, start_nodes, stop_all, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -29,51 +30,63 @@ def test_the_test_configuration_is_stable_offline():
     assert r.metrics['rms_e1_m'] < 3e-3
 
 
-@pytest.mark.parametrize('extra,atol', [
-    ((), 1e-9), (('eha_controller.lead_s=0.0005',), 1e-7),
+#: horizons are run on the shipped design (config/eha.yaml, its base sets below): the test's
+#: paper-structure 'poles' design saturates with a long horizon, and the plant's soft limits
+#: (node-local, not modelled offline) then act in the node and not in the twin
+SHIPPED = ('eha_sim.seed=7', 'eha_sim.load_case=2', 'eha_sim.k=2000.0', 'eha_controller.k=2000.0')
+TIMINGS = [  # (extra parameters, x1 tolerance, base)
+    ((), 1e-9, None),
+    (('eha_controller.lead_s=0.0005',), 1e-7, None),
     (('eha_sim.command_delay=2', 'eha_controller.delay_comp=2', 'eha_sim.k=2000.0',
-      'eha_controller.k=2000.0'), 1e-9)], ids=['on-grid', 'off-grid-lead', 'delay-2'])
-def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol, domain):
+      'eha_controller.k=2000.0'), 1e-9, None),
+    (('eha_sim.samples_per_message=5', 'eha_sim.command_delay=4', 'eha_controller.delay_comp=4',
+      'eha_controller.horizon=16', 'eha_reference.preview=64'), 1e-9, 'eha.yaml'),
+    (('eha_sim.samples_per_message=3', 'eha_sim.command_delay=2', 'eha_controller.delay_comp=2',
+      'eha_controller.horizon=6', 'eha_reference.preview=40'), 1e-9, 'eha.yaml'),
+]
+
+
+@pytest.mark.parametrize('extra,atol,base', TIMINGS,
+                         ids=['on-grid', 'off-grid-lead', 'delay-2', 'M5-d4-H16', 'M3-d2-H6'])
+def test_lockstep_run_equals_offline_simulate(tmp_path, extra, atol, base, domain):
     # on the grid the wire carries the offline reference values: equal to 1e-9 m (in fact to
     # rounding).  An off-grid lead makes the controller extrapolate the grid point before the
     # needed time (Taylor, 3rd order, ~1e-12 m of reference error) where offline evaluates
     # the profile exactly; the closed loop carries that to ~2e-8 m over a second.
-    values = params_with(SETS + extra)
+    values = (params_with(SETS + extra) if base is None else
+              params_with(SHIPPED + extra, base=REPO / 'config' / base))
     ref = offline.simulate(values, DURATION, delay=values['eha_sim']['command_delay'])
     n = len(ref.t)
     pf = write_params(tmp_path / 'p.yaml', values)
     sim_args = ['-p', f'duration:={DURATION}', '-p', 'wait_for_subscribers:=1',
                 '-p', f'summary_file:={tmp_path / "summary.json"}']
+    dt_ns = round(1e9 / values['eha_sim']['rate_hz'])
+    last_ns = (n - 1) * dt_ns
     with Listener(domain, [C.GROUND_TRUTH, C.CONTROLLER_STATE]) as lis:
         procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=True,
                             extra={'eha_sim': sim_args})
         try:
-            last_ns = (n - 1) * round(1e9 / values['eha_sim']['rate_hz'])
-
-            def has_last(msgs):  # the handshake re-publishes sample 0: count stamps
-                return any(C.time_to_ns(m.header.stamp) == last_ns for m in msgs)
-
-            truth = lis.wait_until(C.GROUND_TRUTH.name, has_last, timeout=90.0)
-            ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_last, timeout=10.0)
+            truth = lis.wait_until(C.GROUND_TRUTH.name, has_sample(last_ns), timeout=90.0)
+            ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_sample(last_ns), timeout=10.0)
         finally:
             codes = stop_all(procs)
     assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
-    dt_ns = round(1e9 / values['eha_sim']['rate_hz'])
     x1 = {}
-    for m in truth:
-        k, rem = divmod(C.time_to_ns(m.header.stamp), dt_ns)
+    for t, pos in series_points(truth).items():
+        k, rem = divmod(t, dt_ns)
         assert rem == 0
-        x1[k] = m.position[0]
+        x1[k] = pos[0]
     assert sorted(x1) == list(range(n)), 'every sample exactly once (ground truth is deep)'
     got = np.array([x1[k] for k in range(n)])
     np.testing.assert_allclose(got, ref.x[:, 0], rtol=0.0, atol=atol)
-    # the controller's side too: the command sequence is the offline one
-    u = {C.time_to_ns(m.header.stamp) // dt_ns: m.position[5] for m in ctrl}
+    # the controller's side too: the current planned for each sample is the offline one
+    u = {t // dt_ns: pos[5] for t, pos in series_points(ctrl).items()}
     ks = sorted(k for k in u if k < n)
     np.testing.assert_allclose([u[k] for k in ks], ref.u[ks], rtol=0.0, atol=1e-9 if atol <= 1e-9
                                else 1e-5)
     summary = json.loads((tmp_path / 'summary.json').read_text())
-    assert summary['samples'] == n and summary['lost_commands'] == 0
+    assert summary['samples_published'] == n and summary['samples_uncovered'] == 0
+    assert summary['samples_fresh'] + summary['samples_idle'] == n
 
 
 def test_eha_run_lockstep_json_matches_offline_metrics(tmp_path, domain):
@@ -89,7 +102,7 @@ def test_eha_run_lockstep_json_matches_offline_metrics(tmp_path, domain):
     assert m['rms_e1_m'] == pytest.approx(ref['rms_e1_m'], abs=1e-9)
     assert m['max_abs_e1_m'] == pytest.approx(ref['max_abs_e1_m'], abs=1e-9)
     assert m['stable'] == ref['stable']
-    assert m['lost_commands'] == 0 and m['rate_hz'] > 0
+    assert m['samples_uncovered'] == 0 and m['rate_hz'] > 0
     assert m['rtt_p50_s'] is not None and m['rtt_p50_s'] <= m['rtt_p99_s']
 
 
@@ -112,25 +125,22 @@ def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
         proc = NodeProcess('eha_composed', args, domain, tmp_path,
                            module='eha_sim.ros.composed')
         try:
-            def has_last(msgs):
-                return any(C.time_to_ns(m.header.stamp) == last_ns for m in msgs)
-
-            truth = lis.wait_until(C.GROUND_TRUTH.name, has_last, timeout=90.0)
-            ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_last, timeout=10.0)
+            truth = lis.wait_until(C.GROUND_TRUTH.name, has_sample(last_ns), timeout=90.0)
+            ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_sample(last_ns), timeout=10.0)
             names = {nm for nm, _ns in lis.node.get_node_names_and_namespaces()}
         finally:
             code = proc.stop()
     assert code == 0, proc.output()[-2000:]
     assert {'eha_sim', 'eha_controller', 'eha_reference'} <= names, names
-    x1 = {C.time_to_ns(m.header.stamp) // dt_ns: m.position[0] for m in truth}
+    x1 = {t // dt_ns: pos[0] for t, pos in series_points(truth).items()}
     assert sorted(x1) == list(range(n))
     np.testing.assert_allclose([x1[k] for k in range(n)], ref.x[:, 0], rtol=0.0, atol=1e-9)
-    u = {C.time_to_ns(m.header.stamp) // dt_ns: m.position[5] for m in ctrl}
+    u = {t // dt_ns: pos[5] for t, pos in series_points(ctrl).items()}
     ks = sorted(k for k in u if k < n)
     assert len(ks) >= n - 1
     np.testing.assert_allclose([u[k] for k in ks], ref.u[ks], rtol=0.0, atol=1e-9)
     summary = json.loads((tmp_path / 'summary.json').read_text())
-    assert summary['samples'] == n and summary['lost_commands'] == 0
+    assert summary['samples_published'] == n and summary['samples_uncovered'] == 0
 
 
 @pytest.mark.realtime

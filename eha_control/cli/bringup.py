@@ -214,13 +214,20 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def stop_processes(procs: dict[str, subprocess.Popen[bytes]]) -> None:
+def stop_processes(procs: dict[str, subprocess.Popen[bytes]], *, finished: bool = True
+                   ) -> None:
     """End every process (SIGINT, then SIGTERM, then SIGKILL).  The recorder goes first,
     while the nodes still run: a reliable reader that fell behind is repaired from the
     writers' history, which ends with the writer, so the recorder drains (its own SIGINT
     handling) before the publishers go."""
     from eha_control.cli.recording import RECORDER_NODE
 
+    # a plant that finished its run ends by itself once every reader acknowledged its last
+    # samples (it waits for that): let it, so no reader loses the run's tail
+    plant = [p for n, p in procs.items() if n in PLANT_PROCESSES] if finished else []
+    end = time.monotonic() + 4.0
+    while time.monotonic() < end and any(p.poll() is None for p in plant):
+        time.sleep(0.05)
     first = {n: p for n, p in procs.items() if n == RECORDER_NODE}
     if first:
         _stop_all(first)

@@ -434,13 +434,14 @@ def main(argv: list[str] | None = None) -> int:
     gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs: dict[str, Any] = {}
+    sup = Supervision(status='interrupted')
     try:
         procs, logs = launch(plan, monitor)
         sup = supervise(plan, procs, monitor, t_start)
     except KeyboardInterrupt:
-        sup = Supervision(status='interrupted', t_end=time.monotonic())
+        sup.t_end = time.monotonic()
     finally:
-        stop_processes(procs)
+        stop_processes(procs, finished=sup.status == 'complete')
         for f in logs.values():
             f.close()
         for sig, handler in old_handlers.items():

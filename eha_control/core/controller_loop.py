@@ -71,13 +71,13 @@ class ReferenceBuffer:
         """Reference at ``t_ns``: exact point, else Taylor from the latest point before it.
 
         None when there is no point at or before ``t_ns`` or (``extrapolate`` false) when the
-        needed time is not a point.
+        needed time is beyond the newest point (lockstep: wait for it rather than guess).
         """
         exact = self.points.get(t_ns)
         if exact is not None:
             return exact
         times = self.times
-        if not times or not extrapolate:
+        if not times or (t_ns > times[-1] and not extrapolate):
             return None
         i = bisect.bisect_right(times, t_ns) - 1
         if i < 0:

@@ -109,6 +109,8 @@ class Monitor:
 
     def _join(self, stamp: int, x1: float, mL: float, x1d: float, u: float, mL_hat: float
               ) -> None:
+        if x1d != x1d:  # (NaN) a sample before the reference's first point: not a tracked one
+            return
         self.rows.append((stamp, x1, x1d, u, mL, mL_hat))
         if self.joined_last is None or stamp > self.joined_last:
             self.joined_last = stamp

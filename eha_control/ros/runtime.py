@@ -188,6 +188,8 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+        # our handlers stay: a SIGINT/SIGTERM that arrives while the interpreter winds down
+        # (eha run stopping a node that has just finished) must not turn a clean exit into
+        # a death by signal
+        del old
     return code

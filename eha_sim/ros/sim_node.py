@@ -316,7 +316,7 @@ class PlantNode(Node):
         if self.throttle('handshake'):
             self.get_logger().info('waiting for the command for the first message (handshake)')
         if self._first_message is not None:
-            self._publish(self._first_message)
+            self._publish(self._first_message, again=True)
 
     # -- the loop -----------------------------------------------------------------------
     def _on_tick(self) -> None:
@@ -352,7 +352,7 @@ class PlantNode(Node):
 
     _first_message: list[Reading] | None = None
 
-    def _publish(self, rows: list[Reading]) -> None:
+    def _publish(self, rows: list[Reading], *, again: bool = False) -> None:
         """One message of samples: ``joint_state_series`` first (the loop's critical path),
         then ``/clock`` (lockstep), ``applied_current``, ``sim/ground_truth`` and, every so
         many messages, ``joint_states``."""
@@ -364,7 +364,8 @@ class PlantNode(Node):
         for r in rows:
             values += (r.x1, r.x2, area * r.x3)
         self.pub_series.publish(self._state_w.pack(stamp, values, offsets))
-        loop.published_message(rows, time.monotonic_ns())
+        if not again:  # (the handshake's re-publication is the same message)
+            loop.published_message(rows, time.monotonic_ns())
         if self._first_message is None:
             self._first_message = rows
             self._cpu_first = time.process_time()
