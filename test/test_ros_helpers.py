@@ -12,11 +12,11 @@ pytest.importorskip('rclpy')
 
 from eha_control import params as P  # noqa: E402
 from eha_control.cli.bringup import choose_domain_id, process_specs, ros_arg  # noqa: E402
-from eha_control.ros.controller_node import ReferenceBuffer  # noqa: E402
+from eha_control.core.controller_loop import ReferenceBuffer  # noqa: E402
 from eha_control.core.reference import PaperSine  # noqa: E402
 from eha_control.ros.parameters import descriptor, param_sources  # noqa: E402
 from eha_control.ros.runtime import Throttle  # noqa: E402
-from eha_sim.ros.sim_node import RttHistogram  # noqa: E402
+from eha_sim.plant_loop import RttHistogram  # noqa: E402
 from eha_msgs_py import cdr  # noqa: E402
 
 DT = 1_000_000
