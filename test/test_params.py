@@ -84,7 +84,7 @@ def test_node_local_parameters_in_a_params_file_are_checked_not_rejected(tmp_pat
     f = tmp_path / 'p.yaml'
     f.write_text('eha_sim:\n  ros__parameters:\n    command_timeout: 0.01\n'
                  '    realtime_priority: 50\n    summary_file: ""\n    use_sim_time: true\n'
-                 'eha_controller:\n  ros__parameters:\n    max_future: 0.1\n'
+                 'eha_controller:\n  ros__parameters:\n    clock_tolerance: 0.1\n'
                  'eha_reference:\n  ros__parameters:\n    publish_every: 5\n', encoding='utf-8')
     values = load_params(f)
     assert 'command_timeout' not in values['eha_sim']  # the nodes read them from the file

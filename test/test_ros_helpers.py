@@ -48,7 +48,7 @@ def test_off_grid_is_taylor_from_the_point_before():
     np.testing.assert_allclose(buf.at(120 * DT, extrapolate=True)[:2], ref.sample(0.120)[:2],
                                rtol=1e-6, atol=1e-9)
     assert buf.at(99 * DT, extrapolate=True) is None  # nothing at or before
-    assert buf.earliest() == ref.sample(0.100)
+    assert buf.earliest() == (100 * DT, ref.sample(0.100))
 
 
 def test_buffer_stays_bounded():
@@ -138,24 +138,6 @@ def test_domain_and_throttle():
     assert th('a') and not th('a') and th('b')
 
 
-def test_signals_from_cdr_match_the_message():
-    from rclpy.serialization import serialize_message
-
-    from eha_msgs_py import cdr
-
-    from eha_msgs_py import contract as C
-
-    for names, values, frame in ((C.GROUND_TRUTH_SIGNALS, [0.01, -0.2, 3.0e6, 98.0, 1.5], ''),
-                                 (C.CONTROLLER_SIGNALS, [1e-6, 2e-3, 90.0, 5.0, 1e5, 0.01],
-                                  'odd_len')):
-        msg = C.make_signals(1_234_567_890_123, names, values)
-        msg.header.frame_id = frame
-        data = serialize_message(msg)
-        assert cdr.read_signals_cdr(data) == (1_234_567_890_123, tuple(values))
-        with pytest.raises(C.ContractError):
-            cdr.read_signals_cdr(data[:40])
-
-
 def test_cdr_readers_match_the_message_readers():
     import random
 
@@ -163,12 +145,14 @@ def test_cdr_readers_match_the_message_readers():
 
     from eha_msgs_py import contract as C
 
-    st = C.make_state(123_456_789_012, 'eha_joint', 0.01, -0.2, 55.5)
+    st = C.make_state_series(123_456_789_012, DT, 'eha_joint', [(0.01, -0.2, 55.5),
+                                                                  (0.02, -0.1, 56.0)])
     st.header.frame_id = 'base'
-    assert cdr.read_state_cdr(serialize_message(st), 'eha_joint') == C.read_state(st, 'eha_joint')
-    cmd = C.make_command(5_000_000, 'eha_joint', 0.0123)
-    assert cdr.read_command_cdr(serialize_message(cmd), 'eha_joint') == C.read_command(
-        cmd, 'eha_joint')
+    assert cdr.read_state_series_cdr(serialize_message(st), 'eha_joint') == [
+        (123_456_789_012, 0.01, -0.2, 55.5), (123_456_789_012 + DT, 0.02, -0.1, 56.0)]
+    cmd = C.make_horizon(5_000_000, 'eha_joint', [(DT, 0.0123), (2 * DT, 0.0124)], 'me')
+    assert cdr.read_horizon_cdr(serialize_message(cmd), 'eha_joint') == (
+        5_000_000, 'me', [(5_000_000 + DT, 0.0123), (5_000_000 + 2 * DT, 0.0124)])
     rng = random.Random(1)
     ref = C.make_reference(10**12 + 7, DT, 'eha_joint',
                            [tuple(rng.uniform(-1, 1) for _ in range(4)) for _ in range(20)])
@@ -180,9 +164,9 @@ def test_cdr_readers_match_the_message_readers():
         pt.accelerations, pt.effort = [9.0, pt.accelerations[0]], [9.0, pt.effort[0]]
     assert cdr.read_reference_cdr(serialize_message(ref), 'eha_joint') == C.read_reference(
         ref, 'eha_joint')
-    for bad in (C.make_state(1, 'other', 0.0, 0.0, 0.0),
-                C.make_state(1, 'eha_joint', math.nan, 0.0, 0.0)):
+    for bad in (C.make_state_series(1, DT, 'other', [(0.0, 0.0, 0.0)]),
+                C.make_state_series(1, DT, 'eha_joint', [(math.nan, 0.0, 0.0)])):
         with pytest.raises(C.ContractError):
-            cdr.read_state_cdr(serialize_message(bad), 'eha_joint')
+            cdr.read_state_series_cdr(serialize_message(bad), 'eha_joint')
     with pytest.raises(C.ContractError):
         cdr.read_reference_cdr(serialize_message(ref)[:100], 'eha_joint')

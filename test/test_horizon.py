@@ -1,0 +1,74 @@
+"""The device side of commands as horizons (``eha_sim.horizon``): which current each sample
+gets, counted by source, and the watchdog's trip and latch."""
+
+from __future__ import annotations
+
+import pytest
+
+from eha_sim.horizon import (BUFFERED, FRESH, IDLE, SAFE, UNCOVERED, HorizonBuffer,
+                             due_sample)
+
+MS = 1_000_000
+
+
+@pytest.mark.parametrize(('delay', 'batch', 'want'), [
+    (1, 1, {0: -1, 1: 0, 2: 1, 10: 9}),
+    (4, 5, {0: -1, 7: -1, 8: 4, 12: 4, 13: 9, 17: 9, 18: 14}),
+    (2, 3, {0: -1, 3: -1, 4: 2, 6: 2, 7: 5}),
+])
+def test_due_sample_is_the_newest_message_end_e_with_e_plus_delay_at_most_k(delay, batch, want):
+    for k, e in want.items():
+        assert due_sample(k, delay, batch) == e
+        if e >= 0:
+            assert (e + 1) % batch == 0 and e + delay <= k < e + batch + delay
+
+
+def test_fresh_then_buffered_then_uncovered_and_latched():
+    """M = 5, d = 4, H = 12; a horizon covers 10 ms after its receipt on the device clock."""
+    dev = HorizonBuffer(delay=4, batch=5, timeout_ns=10 * MS)
+    assert dev.current_for(0, 0) == (0.0, IDLE)
+    # the command answering message 0..4 arrives at 6 ms, covers samples 8..19
+    dev.receive(4, 8, [0.1 + 0.01 * i for i in range(12)], 6 * MS)
+    assert dev.current_for(7, 7 * MS) == (0.0, UNCOVERED)  # nothing covers 7: armed, trips
+    assert dev.trips == 1 and dev.tripped
+    # the command for message 0..4 answers sample 4 < the trip's 7: it cannot clear the trip
+    assert dev.current_for(8, 8 * MS) == (0.0, UNCOVERED)
+    # a command answering message 5..9 (sample 9 >= the trip) clears it from its first
+    # sample on; before that, only the older one covers 12, and it cannot
+    dev.receive(9, 13, [0.2 + 0.01 * i for i in range(12)], 11 * MS)
+    assert dev.current_for(12, 12 * MS) == (0.0, UNCOVERED) and dev.tripped
+    assert dev.current_for(13, 13 * MS) == (pytest.approx(0.2), FRESH)
+    assert not dev.tripped and dev.trips == 1
+    # the message 10..14 answer is lost: 18 is covered by the one from 11 ms, buffered
+    assert dev.current_for(18, 18 * MS) == (pytest.approx(0.25), BUFFERED)
+    # 22 ms: the newest horizon is 11 ms old (> 10 ms): uncovered, latched
+    assert dev.current_for(22, 22 * MS) == (0.0, UNCOVERED)
+    assert dev.trips == 2
+    dev.receive(14, 18, [0.3] * 12, 23 * MS)  # answers 14 < 22: taken, but cannot clear
+    assert dev.stale_after_trip == 1
+    assert dev.current_for(23, 23 * MS) == (0.0, UNCOVERED)
+    assert dev.counts == [1, 1, 5, 1, 0]
+
+
+def test_a_horizon_counts_only_from_its_receipt_on():
+    """The device judges each sample at its own time: a command that arrived after a
+    sample's time does not apply to it, even when the host asks later (a stalled host)."""
+    dev = HorizonBuffer(delay=1, batch=1, timeout_ns=10 * MS)
+    dev.receive(0, 1, [0.1, 0.1, 0.1], 0)
+    dev.receive(1, 2, [0.2, 0.2, 0.2], 5 * MS)  # arrived at 5 ms
+    assert dev.current_for(2, 2 * MS) == (pytest.approx(0.1), BUFFERED)
+    assert dev.current_for(3, 5 * MS) == (pytest.approx(0.2), BUFFERED)
+    assert dev.current_for(3, None) == (pytest.approx(0.2), BUFFERED)  # lockstep: all arrived
+
+
+def test_old_and_duplicate_commands_are_ignored_and_safe_state():
+    dev = HorizonBuffer(delay=1, batch=1, keep=2)
+    assert dev.receive(5, 6, [0.1], 0)
+    assert not dev.receive(5, 6, [0.9], 0) and not dev.receive(3, 4, [0.9], 0)
+    assert dev.current_for(6) == (pytest.approx(0.1), FRESH)
+    dev.disable()
+    assert dev.current_for(7) == (0.0, SAFE) and not dev.receive(9, 10, [0.2], 0)
+    dev.enable()
+    assert dev.receive(9, 10, [0.2], 0) and dev.current_for(10) == (pytest.approx(0.2), FRESH)
+    with pytest.raises(ValueError, match='batch >= 1'):
+        HorizonBuffer(delay=1, batch=0)
