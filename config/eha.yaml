@@ -46,6 +46,11 @@ eha_sim:
     velocity_noise_std: 0.0
     max_step: 1.0e-4    # s, largest plant integration step (ETDRK2; see test_convergence)
     i_max: 0.05         # A
+    # the live loop: 5 samples per message, each answered with a 16-sample horizon of
+    # currents from 4 samples after the message's newest (docs/control.md, docs/performance.md)
+    samples_per_message: 5
+    command_delay: 4    # samples: the deadline of a command
+    stroke: 0.05        # m, end stops
 
 eha_controller:
   ros__parameters:
@@ -73,7 +78,8 @@ eha_controller:
     mu: 1
     mL_init: 0.0
     sign_mode: previous
-    delay_comp: 1
+    delay_comp: 4       # = eha_sim.command_delay
+    horizon: 16         # currents per command
     lead_s: 0.0
     i_max: 0.05
     flow_adapt: true         # estimate the valve-flow gain theta (issue 7, part 3)
@@ -91,4 +97,4 @@ eha_reference:
     step_time: 0.2
     step_duration: 0.3
     position: 0.0
-    preview: 20
+    preview: 64

@@ -24,13 +24,13 @@ def _sections(name: str) -> dict[str, dict[str, Any]]:
 
 
 def test_the_defaults_alone_pass_eha_check_at_1_khz() -> None:
-    """``eha check`` on the bare defaults: rate 1 kHz, one sample of delay, +-20 % plant."""
+    """``eha check`` on the bare defaults: rate 1 kHz, the default deadline, +-20 % plant."""
     from eha_control.analysis.linear import robust_radius
 
     values = P.defaults()
     assert values['eha_controller']['rate_hz'] == values['eha_sim']['rate_hz'] == 1000.0
     delay = values['eha_sim']['command_delay']
-    assert delay == values['eha_controller']['delay_comp'] == 1
+    assert delay == values['eha_controller']['delay_comp']
     res = robust_radius(values, delay, 0.2, 3)
     assert res['stable'], res
     assert res['spectral_radius_worst'] < 1.0

@@ -18,9 +18,10 @@ from eha_msgs_py import contract as C  # noqa: E402
 
 #: node -> (published topics, subscribed topics), in lockstep mode
 EXPECTED = {
-    'eha_sim': ({C.JOINT_STATES, C.GROUND_TRUTH, C.DIAGNOSTICS, C.CLOCK}, {C.VALVE_COMMAND}),
+    'eha_sim': ({C.JOINT_STATE_SERIES, C.JOINT_STATES, C.APPLIED_CURRENT, C.GROUND_TRUTH,
+                 C.DIAGNOSTICS, C.CLOCK}, {C.VALVE_COMMAND, C.ESTOP}),
     'eha_controller': ({C.VALVE_COMMAND, C.CONTROLLER_STATE, C.DIAGNOSTICS},
-                       {C.JOINT_STATES, C.REFERENCE}),
+                       {C.JOINT_STATE_SERIES, C.REFERENCE}),
     'eha_reference': ({C.REFERENCE, C.DIAGNOSTICS}, {C.CLOCK}),
 }
 

@@ -1,16 +1,14 @@
-"""A stalled plant process (SIGSTOP for 150 ms, as a VM or a hardware driver can stall):
-the sim integrates through the periods it missed without publishing them, holding the
-current it last wrote (as a device's output stage would: the node could not write anything
-else), counts them as ``missed_samples`` and not as lost commands (a sample never published
-has no command to lose), and the loop runs on to a complete, stable run.  (Whether its
-watchdog trips once awake depends on whether the commands queued during the stall are taken
-before the first tick: not asserted.)  Real node processes in real time; the numbers are the
-sim's own summary, its /diagnostics and what it published.
+"""Stalls, with commands as horizons: real node processes in real time, the default loop
+(5 samples per message, horizons of 16 from 4 samples after each message, a 10 ms watchdog).
 
-A loaded machine makes the loop miss samples and lose commands of its own; the stall is judged
-by what is stamped inside it and around it: its missed samples are those stamped inside it, and
-its lost commands those of the samples published from 20 ms before it to 100 ms after it,
-read sample by sample from the commands sent and the currents applied."""
+* A stalled **controller** (SIGSTOP shorter than what a horizon covers): the plant rides on
+  the horizon it holds, so no sample goes uncovered, and the run tracks as an unstalled one.
+* A stalled **plant** process (SIGSTOP for 150 ms, as a VM or a driver's host can stall): the
+  sim plays the device, whose clock does not stall with its host, so every sample is still
+  measured and published; the samples slept through get what the device would have applied
+  (the horizon's elements while one covers them, then 0 A, latched, counted uncovered).
+
+The numbers are the sim's own summary and what it published (``applied_current``)."""
 
 from __future__ import annotations
 
@@ -22,8 +20,8 @@ import warnings
 
 import pytest
 
-from ros_util import (MODULES, STABLE_SETS, Listener, params_with,
-                      start_nodes, stop_all, write_params)
+from ros_util import (MODULES, REPO, Listener, params_with, series_points, start_nodes,
+                      stop_all, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -32,127 +30,103 @@ pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 from eha_msgs_py import contract as C  # noqa: E402
 from realtime_util import CpuWindow, RealtimeNotJudged, machine_can_run_the_loop  # noqa: E402
 
-STALL_S = 0.15
 DURATION_S = 2.5
-STALL_AFTER_SAMPLES = 800  #: (the loop settled)
+DT_NS = 1_000_000
 
 
-def test_stalled_sim_counts_missed_samples_not_lost_commands(tmp_path, domain):
-    # two samples of command delay: the loop itself loses little here; what it loses and
-    # misses anyway (a loaded machine) is told apart from the stall's by the samples' stamps
-    values = params_with(STABLE_SETS + ('eha_sim.command_delay=2',
-                                        'eha_controller.delay_comp=2'))
+def _run(tmp_path, domain, stall):
+    """One run of the default configuration; ``stall(procs, lis)`` is called once the loop
+    has settled.  Returns the sim's summary, the applied currents by sample, the CPU window."""
+    values = params_with(('eha_sim.seed=4',), base=REPO / 'config' / 'eha.yaml')
+    tmp_path.mkdir(parents=True, exist_ok=True)
     pf = write_params(tmp_path / 'p.yaml', values)
     summary = tmp_path / 'summary.json'
     sim_args = ['-p', f'duration:={DURATION_S}', '-p', 'wait_for_subscribers:=1',
                 '-p', f'summary_file:={summary}']
-    with Listener(domain, [C.GROUND_TRUTH, C.APPLIED_CURRENT, C.VALVE_COMMAND]) as lis:
+    with Listener(domain, [C.GROUND_TRUTH, C.APPLIED_CURRENT]) as lis:
         procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=False,
                             extra={'eha_sim': sim_args})
         try:
-            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= STALL_AFTER_SAMPLES,
-                           timeout=60.0)
+            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 160, timeout=60.0)
             window = CpuWindow()
-            probe = lis.node.create_publisher(C.VALVE_COMMAND.type, C.VALVE_COMMAND.name,
-                                              C.VALVE_COMMAND.qos())
-            sim = procs['eha_sim'].proc
-            t_stop = time.time_ns()
-            os.kill(sim.pid, signal.SIGSTOP)
-            time.sleep(0.02)  # (what the sim published before it stopped has arrived)
-            # a command for the newest sample, sent while the sim sleeps: once it is awake
-            # that sample is still its newest, but the command is 130 ms old by the clock
-            newest = max(C.time_to_ns(m.header.stamp)
-                         for m in list(lis.messages[C.GROUND_TRUTH.name]))
-            probe.publish(C.make_command(newest, 'eha_joint', 0.0))
-            time.sleep(STALL_S - 0.02)
-            os.kill(sim.pid, signal.SIGCONT)
-            t_cont = time.time_ns()
+            marks = stall(procs, lis) if stall else None
             end = time.monotonic() + 30.0
             while time.monotonic() < end and not summary.exists():
                 time.sleep(0.1)
-            time.sleep(0.3)
-            truth = list(lis.messages.get(C.GROUND_TRUTH.name, []))
-            applied = list(lis.messages.get(C.APPLIED_CURRENT.name, []))
-            commands = list(lis.messages.get(C.VALVE_COMMAND.name, []))
+            time.sleep(0.5)
+            applied = series_points(lis.get(C.APPLIED_CURRENT.name))
+            truth = series_points(lis.get(C.GROUND_TRUTH.name))
             cpu = window.result()
         finally:
             codes = stop_all(procs)
     assert codes == {k: 0 for k in MODULES}, {k: p.output()[-2000:] for k, p in procs.items()}
-    s = json.loads(summary.read_text())
-    assert s['done'], s
-    # the probe (and whatever the controller sent meanwhile) was refused as stale by the
-    # clock, though its sample was the newest published one when the sim woke up
-    assert s['rejected_stale'] >= 1, s
-    # the published samples are the planned ones minus the missed ones
-    planned = round(DURATION_S * values['eha_sim']['rate_hz']) + 1
-    assert s['samples'] == planned - s['missed_samples'], s
-    assert s['missed_samples'] >= 0.6 * STALL_S * 1000, s  # (the stall's, and the loop's own)
-    # what follows reads the stall from what the listener (this process) received: it needs
-    # a machine that runs the loop at all, the three nodes and the listener, ~1 core
-    # (robot-class at 0.69 cores missed 77 % of the run, and the listener fell behind its
-    # writers' history; at 0.9 free cores one run here left the stroke, lost commands
-    # piling up); the accounting above holds anyway
+    return json.loads(summary.read_text()), applied, truth, cpu, marks
+
+
+def _stop_for(proc, seconds):
+    t0 = time.time_ns()
+    os.kill(proc.pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    os.kill(proc.pid, signal.SIGCONT)
+    return t0, time.time_ns()
+
+
+def test_a_controller_stall_shorter_than_the_horizon_uncovers_nothing(tmp_path, domain):
+    def stall(procs, lis):
+        ctrl = procs['eha_controller'].proc
+        out = []
+        for _ in range(5):  # five stalls of 4 ms, 200 ms apart
+            out.append(_stop_for(ctrl, 0.004))
+            time.sleep(0.2)
+        return out
+
+    base, _, base_truth, cpu0, _ = _run(tmp_path / 'a', domain, None)
+    s, applied, truth, cpu, marks = _run(tmp_path / 'b', domain, stall)
+    planned = round(DURATION_S * 1000) + 1
+    assert s['samples_published'] == planned and base['samples_published'] == planned
+    print(json.dumps({'stalled': {k: s[k] for k in ('samples_fresh', 'samples_buffered',
+                                                    'samples_uncovered', 'rtt_p99_s')},
+                      'base': {k: base[k] for k in ('samples_fresh', 'samples_buffered',
+                                                    'samples_uncovered', 'rtt_p99_s')}}))
+    ok, why = machine_can_run_the_loop(cpu, need=1.0)
+    ok0, why0 = machine_can_run_the_loop(cpu0, need=1.0)
+    if not (ok and ok0):
+        warnings.warn(RealtimeNotJudged(why or why0), stacklevel=1)
+        return
+    # the samples during and just after each stall rode on the horizon the plant held
+    for t_stop, t_cont in marks:
+        near = [t for t, (_a, src) in applied.items()
+                if t_stop - 5 * DT_NS <= t <= t_cont + 20 * DT_NS]
+        assert near and all(applied[t][1] in (0.0, 1.0) for t in near), [
+            (t, applied[t]) for t in near if applied[t][1] not in (0.0, 1.0)]
+    assert s['samples_buffered'] > base['samples_buffered']  # (the stalls were seen)
+
+
+def test_a_plant_stall_is_lived_through_as_a_device_would(tmp_path, domain):
+    stall_s = 0.15
+
+    def stall(procs, lis):
+        return _stop_for(procs['eha_sim'].proc, stall_s)
+
+    s, applied, truth, cpu, (t_stop, t_cont) = _run(tmp_path, domain, stall)
+    planned = round(DURATION_S * 1000) + 1
+    assert s['done'] and s['samples_published'] == planned, s  # nothing skipped
+    sources = ('fresh', 'buffered', 'uncovered', 'idle', 'safe')
+    assert sum(s[f'samples_{n}'] for n in sources) == planned, s
+    assert s['late_wakeups'] >= 1 and s['max_wakeup_lateness_s'] >= 0.1, s
     ok, why = machine_can_run_the_loop(cpu, need=1.0)
     if not ok:
         warnings.warn(RealtimeNotJudged(why), stacklevel=1)
         return
-    x1 = [m.position[0] for m in truth]
-    assert max(abs(v) for v in x1) < 0.05, 'the loop stayed within the stroke'
-
-    # the missed intervals (applied_current published, joint_states not), and those of the
-    # stall: stamped between the SIGSTOP and the SIGCONT (+ one period of slack each side)
-    dt_ns = round(1e9 / values['eha_sim']['rate_hz'])
-    published = {C.time_to_ns(m.header.stamp) for m in truth}
-    amps = {C.time_to_ns(m.header.stamp): m.effort[0] for m in applied}
-    t0 = min(amps)
-    missed = {t for t in amps if t not in published and t > t0}
-    in_stall = {t for t in missed if t_stop - dt_ns <= t <= t_cont + dt_ns}
-    # a 150 ms stall is ~150 missed samples of its own (before: the summary's total, which
-    # counted the loop's background misses for the stall)
-    assert len(in_stall) >= 0.6 * STALL_S * 1000, (len(in_stall), len(missed), s)
-    assert len(missed) <= s['missed_samples'], (len(missed), s)  # (all reached the listener)
-    # they held the current written just before them
-    for start in sorted(t for t in missed if t - dt_ns not in missed):
-        before_amps, t = amps[start - dt_ns], start
-        while t in missed:
-            assert amps[t] == before_amps, (start, t, before_amps, amps[t])
-            t += dt_ns
-
-    # lost commands: before the fix every missed sample was also one.  Counted sample by
-    # sample around the stall, from what was published (the summary's total mixes in the
-    # loop's own loss on a loaded machine, which the old bound counted against the stall):
-    # the command for sample j acts over interval j + d; if it was lost, the plant held an
-    # older command there, so the current applied differs from every command sent for j
-    # (0 A is the watchdog, which may trip once the sim is awake: not a lost command)
-    d = values['eha_sim']['command_delay']
-    sent: dict[int, set[float]] = {}
-    for m in commands:  # (the controller's, and the probe's 0 A for one sample)
-        sent.setdefault(C.time_to_ns(m.header.stamp), set()).add(m.effort[0])
-    first = min(sent)
-
-    i_max = values['eha_sim']['i_max']
-
-    def lost(t: int) -> bool:
-        a = amps[t + d * dt_ns]
-        return a not in sent[t] and a != 0.0 and abs(a) != i_max  # (0 A / i_max: safety)
-
-    # (a sample is judged when its command and the current of its interval reached the
-    # listener, and that interval was a tick's, not one slept through, whose current is the
-    # one held: one it did not see is not counted either way)
-    judged = [t for t in sorted(published) if t >= first and t + d * dt_ns in amps
-              and t + d * dt_ns in published and t in sent]
-    lost_all = [t for t in judged if lost(t)]
-    near = [t for t in judged if t_stop - 20_000_000 <= t <= t_cont + 100_000_000]
-    unseen = s['samples'] - len(judged)
-    print(json.dumps({'missed_in_stall': len(in_stall), 'missed_total': s['missed_samples'],
-                      'lost_total': s['lost_commands'], 'lost_seen': len(lost_all),
-                      'published': s['samples'], 'judged': len(judged), 'unseen': unseen,
-                      'lost_within_100ms_of_the_stall': sum(map(lost, near))}))
-    assert len(judged) >= 0.5 * s['samples'], (len(judged), s)  # (the listener saw most)
-    # the sim's count is of published samples: it does not count the missed ones again
-    # (the old bug: every missed sample, here 250-460 of them, more than the currents show;
-    # before, lost < 0.25 * missed_samples, which the loop's own loss on a loaded machine
-    # broke: 347 lost beside 458 missed in one run here).  The samples the listener could
-    # not judge may all be lost.
-    assert s['lost_commands'] <= len(lost_all) + unseen + 0.25 * len(in_stall), (
-        len(lost_all), unseen, s)
+    assert sorted(applied) == sorted(truth) and len(applied) == planned  # all reached us
+    inside = sorted(t for t in applied if t_stop + 15 * DT_NS <= t <= t_cont - DT_NS)
+    # from 15 ms into the stall no horizon received before it covers a sample any more (the
+    # newest was at most ~5 ms old then, it covers 10 ms): 0 A, uncovered, latched
+    assert len(inside) >= 0.6 * stall_s * 1000
+    assert all(applied[t] == (0.0, 2.0) for t in inside), [
+        (t, applied[t]) for t in inside if applied[t] != (0.0, 2.0)][:5]
+    assert s['samples_uncovered'] >= len(inside) and s['watchdog_trips'] >= 1
+    # and it went on: the samples of the last half second were fresh again
+    tail = [t for t in applied if t > max(applied) - 500 * DT_NS]
+    assert sum(applied[t][1] == 0.0 for t in tail) > 0.8 * len(tail)
+    assert max(abs(p[0]) for p in truth.values()) < 0.05  # within the stroke

@@ -17,13 +17,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog='eha check', description=linear.__doc__.split('\n\n')[0])
     ap.add_argument('params', metavar='FILE', help='params YAML (e.g. config/eha.yaml)')
     ap.add_argument('--rate', type=float, default=None, help='sample rate [Hz] (default: file)')
-    ap.add_argument('--delay', type=int, default=1, help='transport delay [samples] (1)')
+    ap.add_argument('--delay', type=int, default=None,
+                    help="transport delay [samples] (default: the file's command_delay)")
     ap.add_argument('--spread', type=float, default=0.2, help='+- relative plant spread (0.2)')
     ap.add_argument('--points', type=int, default=5, help='grid points per axis (5)')
     ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE')
     ap.add_argument('--json', action='store_true', help='print one JSON object')
     args = ap.parse_args(argv)
-    if args.delay < 0:
+    if args.delay is not None and args.delay < 0:
         ap.error(f'--delay must be >= 0, got {args.delay}')
     if not 0.0 <= args.spread < 1.0:  # also nan: never a traceback
         ap.error(f'--spread must be in [0, 1), got {args.spread}')
@@ -39,6 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     except ParamError as exc:
         print(f'eha check: {exc}', file=sys.stderr)
         return 2
+    if args.delay is None:
+        args.delay = int(params['eha_sim']['command_delay'])
     res = robust_radius(params, args.delay, args.spread, args.points)
     res.update({'params': str(args.params), 'rate_hz': params['eha_controller']['rate_hz'],
                 'delay': args.delay})

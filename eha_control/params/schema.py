@@ -125,12 +125,12 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'velocity_noise_std': _nonneg(0.0, 'velocity noise sigma', 'm/s'),
         'max_step': _f(1.0e-4, 'largest plant integration step', 's', 0.0, 1.0e-3, lo_open=True),
         'i_max': _pos(0.05, 'valve current limit applied by the plant', 'A'),
-        'command_delay': Spec(int, 1, 'the command deadline d in samples: the horizon '
+        'command_delay': Spec(int, 4, 'the command deadline d in samples: the horizon '
                               'that answers a message whose newest sample is k starts at '
                               'sample k + d, so it has d sample periods to arrive (set the '
                               "controller's delay_comp to the same d)", '', 1, 20,
                               read_only=True),
-        'samples_per_message': Spec(int, 1, 'samples M per joint_state_series message (and '
+        'samples_per_message': Spec(int, 5, 'samples M per joint_state_series message (and '
                                     'per observation message): the loop runs on every '
                                     'sample, the messages at rate_hz / M', '', 1, 50,
                                     read_only=True),
@@ -161,9 +161,9 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'sign_mode': Spec(str, 'previous', "sgn(u) in eq. (11): 'previous' sample (Remark 2) "
                           "or 'numerator' (exact: the sign of the bracket)", '',
                           choices=('previous', 'numerator')),
-        'delay_comp': Spec(int, 1, 'samples of transport delay compensated by prediction',
+        'delay_comp': Spec(int, 4, 'samples of transport delay compensated by prediction',
                            '', 0, 20),
-        'horizon': Spec(int, 1, 'currents per valve_command: the plan for this many samples '
+        'horizon': Spec(int, 16, 'currents per valve_command: the plan for this many samples '
                         'from the deadline on (packetized predictive control); at least '
                         'samples_per_message, more to ride through late or lost commands',
                         '', 1, 200, read_only=True),
@@ -204,7 +204,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'step_time': _nonneg(0.2, 'step: start time', 's'),
         'step_duration': _pos(0.3, 'step: transition duration (septic, C^3)', 's'),
         'position': _f(0.0, 'constant: position; step: start position', 'm', -0.05, 0.05),
-        'preview': Spec(int, 20, 'reference points per message (1 per sample, from the stamp)',
+        'preview': Spec(int, 64, 'reference points per message (1 per sample, from the stamp)',
                         '', 1, 1000),
     },
 }

@@ -184,12 +184,17 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
     finally:
         for node in reversed(nodes):
             close = getattr(node, 'close', None)
-            if close is not None:
-                close()
+            try:
+                if close is not None:
+                    close()
+            except KeyboardInterrupt:  # (a stop signal while closing: close the rest)
+                pass
             node.destroy_node()
         rclpy.try_shutdown()
-        # our handlers stay: a SIGINT/SIGTERM that arrives while the interpreter winds down
-        # (eha run stopping a node that has just finished) must not turn a clean exit into
-        # a death by signal
-        del old
+        # the process is done: a SIGINT/SIGTERM that arrives while the interpreter winds down
+        # (eha run stopping a node that has just finished) must not turn a clean exit into a
+        # death by signal.  (A handler of ours would not do: CPython resets Python-level
+        # handlers to SIG_DFL when it finalises; an ignored signal stays ignored.)
+        for sig in old:
+            signal.signal(sig, signal.SIG_IGN)
     return code

@@ -324,7 +324,9 @@ class PlantNode(Node):
             return
         now = time.monotonic_ns()
         due = self.loop.due(now - self.epoch_mono, self.dt_ns // 2)
-        late = now - (self.epoch_mono + due * self.dt_ns)
+        # late against the time of the next message's newest sample (when it was due)
+        expected = self.epoch_mono + (self.loop.published + self.timing.batch) * self.dt_ns
+        late = now - expected
         self.max_lateness_ns = max(self.max_lateness_ns, late)
         if late > self.timing.batch * self.dt_ns:
             self.late_wakeups += 1
@@ -508,13 +510,7 @@ class PlantNode(Node):
         self._write_summary()
         self._summary_written = True
         self._publish_diagnostics()
-        # the run's last samples reach every reader before this process (and its writers,
-        # with the samples they hold for a reader that lags) goes
-        from rclpy.duration import Duration
-
-        for pub in (self.pub_series, self.pub_applied, self.pub_truth):
-            pub.wait_for_all_acked(Duration(seconds=2.0))
-        self.finished = True
+        self.finished = True  # (close() waits for the readers before the process goes)
 
     def _publish_diagnostics(self) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
@@ -534,9 +530,18 @@ class PlantNode(Node):
         self.pub_diag.publish(arr)
 
     def close(self) -> None:
-        """At exit: the summary (if the run started), the device safe and closed."""
+        """At exit: the summary (if the run started), every reader's acknowledgement of the
+        samples published (a reliable writer that goes takes the samples it still holds for
+        a reader that lags with it: at most 2 s each), the device safe and closed."""
         if self.started and not self._summary_written:
             self._write_summary()
+        from rclpy.duration import Duration
+
+        try:
+            for pub in (self.pub_series, self.pub_applied, self.pub_truth):
+                pub.wait_for_all_acked(Duration(seconds=2.0))
+        except (KeyboardInterrupt, RuntimeError) as exc:  # a second stop signal: go now
+            self.get_logger().warning(f'not waiting for the readers any longer: {exc!r}')
         try:
             self.driver.safe()
             self.driver.close()
