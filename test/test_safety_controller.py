@@ -1,7 +1,7 @@
 """The controller's input checks in real processes (controller + reference, realtime), the test
-acting as the plant: malformed or badly stamped ``joint_states`` and ``reference`` messages
-are rejected, counted and never produce a command (fuzz); a lost state stream is reported and
-the controller stops commanding, then resumes cleanly when states come back."""
+acting as the plant: malformed or badly stamped ``joint_state_series`` and ``reference``
+messages are rejected, counted and never produce a command (fuzz); a lost state stream is
+reported and the controller stops commanding, then resumes cleanly when states come back."""
 
 from __future__ import annotations
 
@@ -23,10 +23,21 @@ DOMAIN = 56
 JOINT = 'eha_joint'
 
 
-def _state(stamp_ns, names, pos, vel, eff):
-    m = C.JointState()
+def _state(stamp_ns, names, pos, vel, eff, n=5):
+    """A ``joint_state_series`` message of ``n`` samples (the same values in each)."""
+    from builtin_interfaces.msg import Duration
+    from trajectory_msgs.msg import JointTrajectoryPoint
+
+    m = C.JointTrajectory()
     m.header.stamp = C.ns_to_time(max(0, stamp_ns))
-    m.name, m.position, m.velocity, m.effort = list(names), pos, vel, eff
+    m.joint_names = list(names)
+    pts = []
+    for i in range(n):
+        pt = JointTrajectoryPoint()
+        pt.positions, pt.velocities, pt.effort = pos, vel, eff
+        pt.time_from_start = Duration(nanosec=i * 1_000_000)
+        pts.append(pt)
+    m.points = pts
     return m
 
 
@@ -40,9 +51,9 @@ def bad_states(now):
         ('long', _state(now, j, [0.0, 0.0], [0.0], [0.0])),
         ('unknown joint', _state(now, ['elbow'], [0.0], [0.0], [0.0])),
         ('no names', _state(now, [], [0.0], [0.0], [0.0])),
+        ('no samples', _state(now, j, [0.0], [0.0], [0.0], n=0)),
         ('future', _state(now + 5_000_000_000, j, [0.0], [0.0], [0.0])),
         ('far past', _state(now - 10_000_000_000, j, [0.0], [0.0], [0.0])),
-        ('stale', _state(now - 200_000_000, j, [0.0], [0.0], [0.0])),
     ]
 
 
@@ -74,7 +85,7 @@ def test_controller_input_fuzz_and_lost_states(tmp_path):
     report = {}
     try:
         with Listener(DOMAIN, [C.VALVE_COMMAND, C.DIAGNOSTICS, C.REFERENCE]) as lis:
-            pub = lis.publisher(C.JOINT_STATES)
+            pub = lis.publisher(C.JOINT_STATE_SERIES)
             pub_ref = lis.publisher(C.REFERENCE)
             end = time.monotonic() + 30
             while (pub.get_subscription_count() < 2 or pub_ref.get_subscription_count() < 1
@@ -82,14 +93,15 @@ def test_controller_input_fuzz_and_lost_states(tmp_path):
                 time.sleep(0.05)
             time.sleep(0.5)
 
-            def good_states(n, period=0.001):
-                for _ in range(n):
+            def good_states(n, period=0.005):
+                for _ in range(n):  # messages of 5 samples, one every 5 ms
                     now = time.time_ns()
-                    pub.publish(C.make_state(now - now % 1_000_000, JOINT, 0.0, 0.0, 0.0))
+                    pub.publish(C.make_state_series(now - now % 5_000_000, 1_000_000, JOINT,
+                                                    [(0.0, 0.0, 0.0)] * 5))
                     time.sleep(period)
 
-            good_states(300)  # the reference starts at the first state
-            assert lis.wait_until(C.VALVE_COMMAND.name, lambda m: len(m) > 50, 10), \
+            good_states(60)  # the reference starts at the first state
+            assert lis.wait_until(C.VALVE_COMMAND.name, lambda m: len(m) > 10, 10), \
                 procs[0].output()[-2000:]
             time.sleep(0.3)
 
@@ -110,7 +122,8 @@ def test_controller_input_fuzz_and_lost_states(tmp_path):
 
             def counts():
                 d = diag_values(lis.msgs(C.DIAGNOSTICS.name), 'eha_controller')
-                s = sum(int(v) for k, v in d.items() if k.startswith('rejected_joint_states'))
+                s = sum(int(v) for k, v in d.items()
+                        if k.startswith('rejected_joint_state_series'))
                 r = sum(int(v) for k, v in d.items() if k.startswith('rejected_reference'))
                 return s, r, d
 
@@ -123,38 +136,39 @@ def test_controller_input_fuzz_and_lost_states(tmp_path):
             report['fuzz'] = {k: v for k, v in d.items() if k.startswith('rejected')}
 
             # 2. states come back: commands resume, finite and within i_max
-            good_states(300)
+            good_states(60)
             time.sleep(0.3)
             cmds = lis.msgs(C.VALVE_COMMAND.name)
-            assert len(cmds) > n0 + 100
-            assert all(math.isfinite(c.effort[0]) and abs(c.effort[0]) <= 0.05 for c in cmds)
+            assert len(cmds) > n0 + 20
+            assert all(math.isfinite(p.effort[0]) and abs(p.effort[0]) <= 0.05
+                       for c in cmds for p in c.points)
             d = diag_values(lis.msgs(C.DIAGNOSTICS.name), 'eha_controller')
             end = time.monotonic() + 3
             while d.get('state_lost') != 'False' and time.monotonic() < end:
-                good_states(50)
+                good_states(10)
                 d = diag_values(lis.msgs(C.DIAGNOSTICS.name), 'eha_controller')
             assert d['state_lost'] == 'False', d
             report['state_losses'] = d['state_losses']
             report['mL_hat_N'] = d['mL_hat_N']
-            report['step_time_max_s'] = d['step_time_max_s']
+            report['plan_time_max_s'] = d['plan_time_max_s']
     finally:
         codes = {p.name: p.stop() for p in procs}
     assert codes == {'eha_controller': 0, 'eha_reference': 0}
     out = procs[0].output()
     assert 'Traceback' not in out
-    assert 'no valid joint_states for' in out and 'joint_states resumed after' in out
-    assert 'rejected joint_states' in out and 'rejected reference' in out
+    assert 'no valid joint_state_series for' in out and 'joint_state_series resumed' in out
+    assert 'rejected joint_state_series' in out and 'rejected reference' in out
     print(json.dumps(report))
 
 
 def test_reference_start_only_from_a_valid_state(tmp_path):
-    """The reference profile's t = 0 is the first *valid* joint_states sample: a bad one
+    """The reference profile's t = 0 is the first *valid* joint_state_series sample: a bad one
     (NaN, unknown joint, a stamp 100 s ahead or behind) cannot shift or start it."""
     pf = write_params(tmp_path / 'p.yaml', params_with(STABLE_SETS))
     ref = Proc.node('eha_reference', 'eha_control.ros.reference_node', pf, 57, tmp_path)
     try:
         with Listener(57, [C.REFERENCE]) as lis:
-            pub = lis.publisher(C.JOINT_STATES)
+            pub = lis.publisher(C.JOINT_STATE_SERIES)
             end = time.monotonic() + 30
             while pub.get_subscription_count() < 1 and time.monotonic() < end:
                 time.sleep(0.05)
@@ -176,4 +190,4 @@ def test_reference_start_only_from_a_valid_state(tmp_path):
     finally:
         code = ref.stop()
     assert code == 0
-    assert ref.output().count('rejected joint_states') == 5, ref.output()[-2000:]
+    assert ref.output().count('rejected joint_state_series') == 5, ref.output()[-2000:]

@@ -130,6 +130,7 @@ class PlantNode(Node):
         self._last_reading: Reading | None = None
         self.fault_samples = 0
         self.source_counts = [0] * len(SOURCES)  #: samples by where their current came from
+        self._last_rx_ns: int | None = None  #: receipt of the newest command admitted
         self.watchdog_trips = 0
         self._cpu_first: float | None = None
         self._cpu_end: float | None = None
@@ -435,6 +436,7 @@ class PlantNode(Node):
                 self._reject(horizon, f'answers sample stamp {answered} ns, newest '
                              f'published {self.loop.stamp(self.loop.published)} ns')
             return
+        self._last_rx_ns = rx
         currents = self.safety.admit(horizon.currents)
         if currents is not None:
             try:
@@ -464,6 +466,10 @@ class PlantNode(Node):
             'stroke_contacts': getattr(getattr(self.driver, 'plant', None),
                                        'stroke_contacts', None),
             'first_publish_mono_ns': self.loop.first_pub_ns,
+            # the newest command's receipt on the sample clock (realtime): sample index
+            'last_command_rx_sample': ((self._last_rx_ns - self.epoch_mono) / self.dt_ns
+                                       if self._last_rx_ns is not None and not self.lockstep
+                                       else None),
             'cpu_percent': self._cpu_percent(),
         })
         out.update(self.safety.status())
