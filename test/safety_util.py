@@ -159,19 +159,30 @@ def diag_values(msgs: list[Any], name_prefix: str) -> dict[str, str]:
 
 
 class Responder:
-    """In-test controller: answers every joint_states sample with ``self.u`` A (None: silent)."""
+    """In-test controller: answers every ``joint_state_series`` message with a horizon of
+    ``self.u`` A (None: silent) for the ``horizon`` samples after its newest one."""
 
-    def __init__(self, lis: Listener, joint: str = 'eha_joint') -> None:
+    def __init__(self, lis: Listener, joint: str = 'eha_joint', horizon: int = 16,
+                 dt_ns: int = 1_000_000) -> None:
         self.joint = joint
-        self.u = None
+        self.u: float | None = None
+        self.horizon = horizon
+        self.dt_ns = dt_ns
         self.pub = lis.publisher(C.VALVE_COMMAND)
-        self.latest = 0
-        self.x = (0.0, 0.0)
-        lis.node.create_subscription(C.JOINT_STATES.type, C.JOINT_STATES.name, self.on_state,
-                                     C.JOINT_STATES.qos())
+        self.latest = 0  #: stamp of the newest sample received [ns]
+        self.x = (0.0, 0.0)  #: (x1, x2) of that sample
+        lis.node.create_subscription(C.JOINT_STATE_SERIES.type, C.JOINT_STATE_SERIES.name,
+                                     self.on_series, C.JOINT_STATE_SERIES.qos())
 
-    def on_state(self, msg):
-        self.latest = C.time_to_ns(msg.header.stamp)
-        self.x = (msg.position[0], msg.velocity[0])
+    def command(self, answered_ns: int, u: float) -> Any:
+        """The horizon answering ``answered_ns``: ``u`` for each of the next samples."""
+        return C.make_horizon(answered_ns, self.joint,
+                              [(i * self.dt_ns, u) for i in range(1, self.horizon + 1)])
+
+    def on_series(self, msg: Any) -> None:
+        last = msg.points[-1]
+        self.latest = (C.time_to_ns(msg.header.stamp) + last.time_from_start.sec * 1_000_000_000
+                       + last.time_from_start.nanosec)
+        self.x = (last.positions[0], last.velocities[0])
         if self.u is not None:
-            self.pub.publish(C.make_command(self.latest, self.joint, self.u))
+            self.pub.publish(self.command(self.latest, self.u))

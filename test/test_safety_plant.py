@@ -11,8 +11,9 @@ import time
 
 import pytest
 
-from safety_util import (STABLE_SETS, Listener, Proc, Responder, diag_values, params_with,
-                         write_params)
+from ros_util import series_points
+from safety_util import (REPO, STABLE_SETS, Listener, Proc, Responder, diag_values,
+                         params_with, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -22,38 +23,48 @@ from eha_msgs_py import contract as C  # noqa: E402
 
 DOMAIN = 52
 JOINT = 'eha_joint'
+DT_NS = 1_000_000
 
 
-def _cmd(stamp_ns, names, effort):
-    m = C.JointState()
-    m.header.stamp = C.ns_to_time(max(0, stamp_ns))
-    m.name = list(names)
-    m.effort = [float(e) for e in effort]
+def _horizon(answered_ns, names, efforts, offsets=None):
+    """A ``valve_command`` with ``efforts[i]`` (a list per point) at ``offsets[i]``."""
+    m = C.make_horizon(max(0, answered_ns), JOINT, [])
+    m.joint_names = list(names)
+    offsets = offsets if offsets is not None else [(i + 1) * DT_NS for i in range(len(efforts))]
+    m.points = [C._point(effort=e, off_ns=o) for e, o in zip(efforts, offsets)]
     return m
 
 
-def fuzz_messages(latest_ns, dt_ns):
+def fuzz_messages(latest_ns):
     """(kind, message) with a large current in every malformed form."""
-    u = 0.04
+    u = [[0.04]] * 16
     return [
-        ('nan', _cmd(latest_ns, [JOINT], [math.nan])),
-        ('inf', _cmd(latest_ns, [JOINT], [math.inf])),
-        ('-inf', _cmd(latest_ns, [JOINT], [-math.inf])),
-        ('no effort', _cmd(latest_ns, [JOINT], [])),
-        ('two efforts', _cmd(latest_ns, [JOINT], [u, u])),
-        ('unknown joint', _cmd(latest_ns, ['other_joint'], [u])),
-        ('no names', _cmd(latest_ns, [], [u])),
-        ('future', _cmd(latest_ns + 1000 * dt_ns, [JOINT], [u])),
-        ('near future', _cmd(latest_ns + 50 * dt_ns, [JOINT], [u])),
-        ('far past', _cmd(latest_ns - 10_000_000_000, [JOINT], [u])),
-        ('stale', _cmd(latest_ns - 100 * dt_ns, [JOINT], [u])),
-        ('off grid', _cmd(latest_ns + 1, [JOINT], [u])),
-        ('zero stamp', _cmd(0, [JOINT], [u])),
+        ('nan', _horizon(latest_ns, [JOINT], [[math.nan]] + u[1:])),
+        ('inf', _horizon(latest_ns, [JOINT], u[1:] + [[math.inf]])),
+        ('-inf', _horizon(latest_ns, [JOINT], [[-math.inf]] * 16)),
+        ('no points', _horizon(latest_ns, [JOINT], [])),
+        ('no effort', _horizon(latest_ns, [JOINT], [[]] * 16)),
+        ('two efforts', _horizon(latest_ns, [JOINT], [[0.04, 0.04]] * 16)),
+        ('unknown joint', _horizon(latest_ns, ['other_joint'], u)),
+        ('no names', _horizon(latest_ns, [], u)),
+        ('future', _horizon(latest_ns + 1000 * DT_NS, [JOINT], u)),
+        ('near future', _horizon(latest_ns + 50 * DT_NS, [JOINT], u)),
+        ('far past', _horizon(latest_ns - 10_000_000_000, [JOINT], u)),
+        ('stale', _horizon(latest_ns - 100 * DT_NS, [JOINT], u)),
+        ('off grid', _horizon(latest_ns + 1, [JOINT], u)),
+        ('zero stamp', _horizon(0, [JOINT], u)),
+        ('answers itself', _horizon(latest_ns, [JOINT], u, [i * DT_NS for i in range(16)])),
+        ('gap', _horizon(latest_ns, [JOINT], u, [(i + 1 + (i > 7)) * DT_NS
+                                                   for i in range(16)])),
+        ('off grid point', _horizon(latest_ns, [JOINT], u, [(i + 1) * DT_NS + 7
+                                                              for i in range(16)])),
     ]
 
 
 def _applied_since(lis, t_ns):
-    return [m.effort[0] for t, m in lis.get(C.APPLIED_CURRENT.name) if t >= t_ns]
+    """Currents of the applied_current samples received at or after ``t_ns``."""
+    return [v[0] for v in series_points(m for t, m in lis.get(C.APPLIED_CURRENT.name)
+                                        if t >= t_ns).values()]
 
 
 def _wait_diag(lis, key, pred, timeout=5.0):
@@ -68,7 +79,7 @@ def _wait_diag(lis, key, pred, timeout=5.0):
 
 
 def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
-    values = params_with(STABLE_SETS + ('eha_sim.seed=2',))
+    values = params_with(('eha_sim.seed=2',), base=REPO / 'config' / 'eha.yaml')
     pf = write_params(tmp_path / 'p.yaml', values)
     sim = Proc.node('eha_sim', 'eha_sim.ros.sim_node', pf, DOMAIN, tmp_path,
                     '-p', 'velocity_limit:=0.02', '-p', 'position_min:=-0.004',
@@ -82,15 +93,14 @@ def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
             while not lis.msgs(C.APPLIED_CURRENT.name) and time.monotonic() < end:
                 time.sleep(0.05)
             assert lis.msgs(C.APPLIED_CURRENT.name), sim.output()[-2000:]
-            dt_ns = 1_000_000
 
             # 1. fuzz: no valid command at all, every bad one with 0.04 A
             t0 = time.time_ns()
             sent = {}
-            n_kinds = len(fuzz_messages(0, dt_ns))
+            n_kinds = len(fuzz_messages(0))
             for _ in range(15):
                 for i in range(n_kinds):  # stamps from the newest sample, just before sending
-                    kind, msg = fuzz_messages(r.latest, dt_ns)[i]
+                    kind, msg = fuzz_messages(r.latest)[i]
                     r.pub.publish(msg)
                     sent[kind] = sent.get(kind, 0) + 1
                     time.sleep(0.003)
@@ -158,7 +168,8 @@ def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
     assert 'Traceback' not in out and 'rejected valve_command' in out and 'E-STOP' in out
     summary = json.loads((tmp_path / 'summary.json').read_text())
     report.update({k: summary[k] for k in ('saturated', 'velocity_limited', 'position_limited',
-                                           'estop_samples', 'watchdog_trips')})
+                                           'samples_safe', 'watchdog_trips')})
+    assert summary['samples_safe'] > 0, summary  # the e-stop's samples, counted by source
     print(json.dumps(report))
 
 
