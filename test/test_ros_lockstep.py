@@ -124,10 +124,11 @@ def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
     with Listener(domain, [C.GROUND_TRUTH, C.CONTROLLER_STATE]) as lis:
         proc = NodeProcess('eha_composed', args, domain, tmp_path,
                            module='eha_sim.ros.composed')
-        try:
+        try:  # (the node names while they run: the process exits at the end of the run)
+            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 1, timeout=90.0)
+            names = {nm for nm, _ns in lis.node.get_node_names_and_namespaces()}
             truth = lis.wait_until(C.GROUND_TRUTH.name, has_sample(last_ns), timeout=90.0)
             ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_sample(last_ns), timeout=10.0)
-            names = {nm for nm, _ns in lis.node.get_node_names_and_namespaces()}
         finally:
             code = proc.stop()
     assert code == 0, proc.output()[-2000:]
@@ -146,8 +147,10 @@ def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
 @pytest.mark.realtime
 def test_eha_run_one_process_realtime(tmp_path, domain):
     """``eha run --one-process`` in real time: one ``eha_composed`` process, a complete run,
-    a stable loop (timing is not asserted: the numbers belong to ``eha bench``)."""
-    values = params_with(SETS)
+    a stable loop (timing is not asserted: the numbers belong to ``eha bench``).  The shipped
+    timing (config/eha.yaml): a sample per message has no horizon to ride through a wake-up
+    that comes late, which one process sharing its executor has many of."""
+    values = params_with(SHIPPED, base=REPO / 'config' / 'eha.yaml')
     pf = write_params(tmp_path / 'p.yaml', values)
     r = subprocess.run(eha_run_cmd('--params', str(pf), '--one-process', '--duration', '1',
                                    '--json'),
