@@ -133,7 +133,7 @@ def test_factory_selects_by_parameter() -> None:
     pid = make_controller({**c, 'controller': 'pid'})
     assert isinstance(pid, PIDController) and math.isnan(pid.mL_hat)
     assert pid.dt == dob.dt == 1e-3
-    assert pid.ref_time(0.5) == pytest.approx(0.5 + 1e-3)  # eha.yaml: delay_comp 1
+    assert pid.ref_time(0.5) == pytest.approx(0.5 + c['delay_comp'] * 1e-3 + c['lead_s'])
     with pytest.raises(ValueError, match='controller'):
         make_controller({**c, 'controller': 'lqr'})
     with pytest.raises(ParamError, match='eha_controller.controller'):
