@@ -62,11 +62,17 @@ class Horizon:
 
 
 class HorizonBuffer:
-    """The newest ``keep`` horizons and the watchdog latch (see the module doc)."""
+    """The newest ``keep`` horizons and the watchdog latch (see the module doc).
 
-    def __init__(self, delay: int, batch: int, timeout_ns: int | None = None, keep: int = 4,
-                 zero: Any = 0.0, uncovered: Any = None) -> None:
-        if delay < 0 or batch < 1 or keep < 1:
+    ``keep`` defaults to ``delay // batch + 4``: the horizons answering the messages after the
+    one due for a sample (``delay // batch`` of them, which do not reach back to it yet), the
+    due one and three older ones to ride through lost or late commands."""
+
+    def __init__(self, delay: int, batch: int, timeout_ns: int | None = None,
+                 keep: int | None = None, zero: Any = 0.0, uncovered: Any = None) -> None:
+        if keep is None and delay >= 0 and batch >= 1:
+            keep = delay // batch + 4
+        if delay < 0 or batch < 1 or keep is None or keep < 1:
             msg = f'HorizonBuffer needs delay >= 0, batch >= 1, keep >= 1; got {delay}, {batch}, {keep}'
             raise ValueError(msg)
         self.delay, self.batch, self.timeout_ns, self.keep = delay, batch, timeout_ns, keep

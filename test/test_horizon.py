@@ -72,3 +72,21 @@ def test_old_and_duplicate_commands_are_ignored_and_safe_state():
     assert dev.receive(9, 10, [0.2], 0) and dev.current_for(10) == (pytest.approx(0.2), FRESH)
     with pytest.raises(ValueError, match='batch >= 1'):
         HorizonBuffer(delay=1, batch=0)
+
+
+@pytest.mark.parametrize('delay,batch', [(4, 1), (10, 1), (7, 2), (4, 5), (0, 1)])
+def test_every_sample_is_fresh_when_each_message_is_answered_on_time(delay, batch):
+    """The horizons of the messages after the one due for a sample do not reach back to it:
+    the buffer must hold those and the due one (with batch 1 and delay 4, a buffer of four
+    horizons held none that covered the sample: every sample went uncovered)."""
+    buf = HorizonBuffer(delay, batch)
+    n, horizon = 200, max(batch, 3) + batch
+    counted = []
+    for k in range(n):
+        if (k + 1) % batch == 0:
+            assert buf.receive(k, k + delay, [float(k + delay + i) for i in range(horizon)], 0)
+        u, source = buf.current_for(k)
+        if k >= delay + batch - 1:  # from the first sample a command can be due for
+            assert (u, source) == (float(k), FRESH), (k, u, source)
+            counted.append(k)
+    assert len(counted) == n - delay - batch + 1 and buf.trips <= 1
