@@ -14,27 +14,16 @@ Phases (one invocation, every child process ended before it returns):
   reliable depth 10) spun by the default ``SingleThreadedExecutor`` and by the
   ``EventsExecutor`` the nodes use, back to back in the same run: achieved rate, RTT and CPU
   per process, and the CPU ratio (the nodes have no executor switch, so this is standalone);
-* ``realtime`` and ``realtime_recorder``: ``eha run --mode realtime`` (``bringup.main``
-  in-process) without and with the recorder: ``loop_rate_hz`` (sim summary), the sim's
-  publish periods (``period_*_us``, from the receive times of ``sim/ground_truth`` in the
-  monitor, which the sim publishes right after ``joint_states`` in the same tick), RTT
-  percentiles and lost commands (sim summary), CPU per node (``/proc``, % of one core);
-* ``realtime_one_process``: the ``realtime`` phase with ``eha run --one-process`` (the three
-  nodes in one ``eha_composed`` process, one executor); ``cpu_percent_total`` is that
-  process's CPU;
-* ``realtime_fifo``: the ``realtime`` phase with ``--realtime-priority 50`` (SCHED_FIFO for the
-  plant and controller processes; ``sim_realtime_priority_applied`` says whether the OS
-  allowed it);
-* ``realtime_delay2`` and ``realtime_delay2_fifo``: the ``realtime`` phase with ``--delay 2``
-  (``command_delay`` and ``delay_comp`` 2: two periods for each command to arrive), without
-  and with SCHED_FIFO 50;
-* ``realtime_nodes_only``: the three node processes started directly with the packaged
-  params, no ``eha run`` and no monitor (so nobody subscribes to ``sim/ground_truth`` or
-  ``controller_state``): CPU per node from ``NODES_ONLY_SETTLE_S`` after the processes
-  start (start-up left out) to the end of a run of ``duration`` + that (``cpu_window_s``);
-  rate, lost commands and RTT of the whole run from the sim's summary;
-* ``realtime_comparison``: rate, lost commands, RTT, CPU and RMS e1 of every realtime phase
-  side by side;
+* the realtime phases (``REALTIME_PHASES``): ``eha run --mode realtime --json`` in a process
+  of its own — M = 1 and the default (config/eha.yaml), each without and with the recorder;
+  the default for case 2, beside ``stress-ng --cpu 2`` (``--stress-duration``), with
+  SCHED_FIFO, in one process, and on the emulator path.  Each phase reports RMS e1 beside its
+  **offline twin** (``offline.simulate`` with the parameters that ``eha run`` resolved: the
+  same seed, case and loop timing), the samples by source (fresh, buffered, uncovered), the
+  round trip, the CPU of every process (``cpu_percent_total``; ``..._scaled``: in cores of
+  the machine a CPU quota such as ``robot-class``'s stands for), the start-up
+  (``first_sample_s``) and, with the recorder, the bag's completeness and the recorder's lag;
+* ``realtime_comparison``: those figures of every realtime phase side by side;
 * ``lockstep`` and ``lockstep_one_process``: ``eha run --mode lockstep`` samples per second,
   three processes and one (``lockstep_samples_per_s``, ``..._one_process``).  Both include
   ``eha run``'s monitor, a fourth process that receives two topics per sample;
@@ -62,6 +51,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -142,7 +132,24 @@ def machine() -> dict[str, Any]:
         'load_average_at_start': [round(v, 2) for v in os.getloadavg()],
         'platform': platform.platform(),
         'other_eha_processes_at_start': _other_eha_processes(),
+        #: ns per ``s += i`` iteration (the loop robot-class times; 110 ns is its reference)
+        'python_loop_ns': _r(python_loop_ns(), 1),
+        'cpu_quota_cores': _r(cpu_quota_cores(), 3),
     }
+
+
+def python_loop_ns(n: int = 300_000, runs: int = 5) -> float:
+    """This machine's Python speed: the best of ``runs`` timings of ``for i in range(n):
+    s += i``, ns per iteration (under a CPU quota this reads faster than the quota allows:
+    the quota throttles whole periods, the loop fits in one)."""
+    best = math.inf
+    for _ in range(runs):
+        t = time.perf_counter()
+        s = 0
+        for i in range(n):
+            s += i
+        best = min(best, time.perf_counter() - t)
+    return best / n * 1e9
 
 
 def _other_eha_processes() -> int:
@@ -179,8 +186,8 @@ def _blocks(fn: Any, n_items: int, block: int, repeats: int) -> float:
 def measure_pure(repeats: int = 5) -> dict[str, Any]:
     """controller_step_us, sim_step_us, offline_realtime_factor (medians)."""
     from eha_control import params as P
-    from eha_control.core.baselines import make_controller
     from eha_control.analysis.offline import simulate
+    from eha_control.core.baselines import make_controller
     from eha_control.params import reference_from
     from eha_sim.config import plant_config
     from eha_sim.plant import Plant
@@ -271,6 +278,8 @@ def _probe_main(argv: list[str]) -> int:
     ap.add_argument('--executor', choices=_EXECUTORS, required=True)
     ap.add_argument('--duration', type=float, default=2.0)
     ap.add_argument('--rate', type=float, default=1000.0)
+    ap.add_argument('--batch', type=int, default=1, help='samples per message: 1 sends a '
+                    'JointState per sample, N > 1 a JointTrajectory of N points every N samples')
     opts = ap.parse_args(argv)
 
     import gc
@@ -282,6 +291,17 @@ def _probe_main(argv: list[str]) -> int:
     from rclpy.signals import SignalHandlerOptions
     from rclpy.task import Future
     from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    batch = opts.batch
+    mtype: Any = JointState if batch == 1 else JointTrajectory
+    rate = opts.rate / batch  # messages per second
+
+    def seq(m: Any) -> float:
+        return m.position[0] if batch == 1 else m.points[0].positions[0]
+
+    def is_stop(m: Any) -> bool:
+        return seq(m) < 0.0
 
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(f'eha_bench_{opts.role}')
@@ -290,7 +310,7 @@ def _probe_main(argv: list[str]) -> int:
     out: dict[str, Any] = {'role': opts.role, 'executor': opts.executor}
     mono = time.monotonic_ns
     if opts.role == 'pong':
-        pub = node.create_publisher(JointState, 'bench_pong', qos)
+        pub = node.create_publisher(mtype, 'bench_pong', qos)
         st = {'n': 0, 'c0': 0.0, 'w0': 0, 'last': 0}
 
         def on_ping(msg: Any) -> None:
@@ -299,25 +319,40 @@ def _probe_main(argv: list[str]) -> int:
             if st['n'] == 1:
                 st['c0'], st['w0'] = time.process_time(), mono()
             st['last'] = mono()
-            if msg.name and msg.name[0] == 'stop':
+            if is_stop(msg):
                 out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
                                       / max(1e-9, (mono() - st['w0']) * 1e-9))
                 out['received'] = st['n']
                 done.set_result(True)
 
-        node.create_subscription(JointState, 'bench_ping', on_ping, qos)
+        node.create_subscription(mtype, 'bench_ping', on_ping, qos)
     else:
-        pub = node.create_publisher(JointState, 'bench_ping', qos)
-        msg = JointState()
-        msg.name = ['eha_joint']
-        msg.position, msg.velocity, msg.effort = [0.0], [0.0], [0.0]
-        n_target = int(round(opts.duration * opts.rate))
+        pub = node.create_publisher(mtype, 'bench_ping', qos)
+
+        def make(k: float) -> Any:  # a new message each time, as a node builds one
+            if batch == 1:
+                m = JointState()
+                m.name = ['eha_joint']
+                m.position, m.velocity, m.effort = [k], [0.0], [0.0]
+                return m
+            m = JointTrajectory()
+            m.joint_names = ['eha_joint']
+            pts = []
+            for i in range(batch):
+                pt = JointTrajectoryPoint()
+                pt.positions, pt.velocities, pt.effort = [k if i == 0 else 0.0], [0.0], [0.0]
+                pt.time_from_start.nanosec = i * 1_000_000
+                pts.append(pt)
+            m.points = pts
+            return m
+
+        n_target = round(opts.duration * rate)
         sent: dict[int, int] = {}
         rtts: list[int] = []
         st = {'k': 0, 'started': False, 'c0': 0.0, 'w0': 0, 'w1': 0, 'since': None}
 
         def on_pong(m: Any) -> None:
-            k = int(m.position[0])
+            k = int(seq(m))
             t = sent.pop(k, None)
             if t is not None:
                 rtts.append(mono() - t)
@@ -339,20 +374,18 @@ def _probe_main(argv: list[str]) -> int:
                 if not st['w1']:
                     st['w1'] = mono()
                     st['c1'] = time.process_time()
-                    msg.name = ['stop']
-                    msg.position = [-1.0]
-                    pub.publish(msg)
+                    pub.publish(make(-1.0))
                     st['stop_at'] = time.monotonic()
                 elif time.monotonic() - st['stop_at'] > 0.2 and not done.done():
                     done.set_result(True)
                 return
-            msg.position = [float(k)]
+            m = make(float(k))
             sent[k] = mono()
-            pub.publish(msg)
+            pub.publish(m)
             st['k'] = k + 1
 
-        sub = node.create_subscription(JointState, 'bench_pong', on_pong, qos)
-        node.create_timer(1.0 / opts.rate, tick)
+        sub = node.create_subscription(mtype, 'bench_pong', on_pong, qos)
+        node.create_timer(1.0 / rate, tick)
     ex: Any = SingleThreadedExecutor() if opts.executor == 'single' else EventsExecutor()
     ex.add_node(node)
     gc.collect()
@@ -368,7 +401,7 @@ def _probe_main(argv: list[str]) -> int:
         if opts.role == 'ping' and st.get('w1'):
             wall = (st['w1'] - st['w0']) * 1e-9
             out['sent'] = st['k']
-            out['rate_hz'] = (st['k'] - 1) / wall if wall > 0 else None
+            out['rate_hz'] = (st['k'] - 1) / wall if wall > 0 else None  # messages/s
             out['cpu_percent'] = 100.0 * (st['c1'] - st['c0']) / wall if wall > 0 else None
             out['returned'] = len(rtts)
             p = _percentiles_us(rtts)
@@ -395,19 +428,20 @@ def _stop_procs(procs: list[subprocess.Popen[bytes]]) -> None:
             time.sleep(0.02)
 
 
-def measure_executor(kind: str, duration: float) -> dict[str, Any]:
+def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, Any]:
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(_free_domain())
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     cmd = [sys.executable, '-m', _PROBE_MODULE, '--probe']
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        pong = subprocess.Popen([*cmd, 'pong', '--executor', kind, '--duration', str(duration)],
+        args = ['--executor', kind, '--duration', str(duration), '--batch', str(batch)]
+        pong = subprocess.Popen([*cmd, 'pong', *args],
                                 env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
         procs.append(pong)
-        ping = subprocess.Popen([*cmd, 'ping', '--executor', kind, '--duration', str(duration)],
+        ping = subprocess.Popen([*cmd, 'ping', *args],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
         procs.append(ping)
@@ -425,6 +459,7 @@ def measure_executor(kind: str, duration: float) -> dict[str, Any]:
         return {'error': 'no result from the probe processes'}
     cpu = [a.get('cpu_percent'), b.get('cpu_percent')]
     return {
+        'samples_per_message': batch,
         'rate_hz': _r(a.get('rate_hz')),
         'rtt_p50_us': _r(a.get('rtt_p50_us'), 1),
         'rtt_p99_us': _r(a.get('rtt_p99_us'), 1),
@@ -441,6 +476,12 @@ def measure_executors(duration: float) -> dict[str, Any]:
     for kind in _EXECUTORS:
         _err(f'executor probe: {kind}, {duration:g} s at 1 kHz')
         out[kind] = measure_executor(kind, duration)
+    from eha_control import params as P
+
+    m = P.load_params(P.config_path('eha.yaml'))['eha_sim']['samples_per_message']
+    _err(f'executor probe: events, {duration:g} s of {m}-sample JointTrajectory messages at '
+         f'{1000 // m} Hz (the floor of the default loop\'s message rate)')
+    out['events_batch'] = measure_executor('events', duration, batch=m)
     s, e = out['single'].get('cpu_percent_total'), out['events'].get('cpu_percent_total')
     out['cpu_ratio_single_over_events'] = _r(s / e, 2) if s and e else None
     rs, re_ = out['single'].get('rate_hz'), out['events'].get('rate_hz')
@@ -455,134 +496,219 @@ def measure_executors(duration: float) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------
-# eha run phases (bringup.main in-process; its Monitor also records receive times)
-def _period_monitor_class() -> Any:
-    from eha_control.cli import run as bringup
+# realtime phases: ``eha run ... --json`` in a process of its own, beside its offline twin
+@dataclass(frozen=True)
+class RunPhase:
+    """One realtime phase: what it shows, the ``--set`` values on config/eha.yaml, the
+    further ``eha run`` arguments, and whether CPU hogs run beside it."""
 
-    class PeriodMonitor(bringup.Monitor):
-        """bringup's monitor, also keeping the receive time of every new ground-truth sample
-        (the sim publishes it right after joint_states in the same tick)."""
+    what: str
+    sets: tuple[str, ...] = ()
+    args: tuple[str, ...] = ()
+    stress: bool = False
 
-        recv_ns: list[int]
-
-        def _on_truth(self, msg: Any) -> None:
-            # whatever form the message takes (raw CDR or a message): a new sample is one
-            # that bumps the monitor's distinct-sample count
-            now = time.monotonic_ns()
-            n = getattr(self, 'truth_count', 0)
-            super()._on_truth(msg)
-            if getattr(self, 'truth_count', n + 1) > n:
-                self.recv_ns.append(now)
-
-    return PeriodMonitor
+    @property
+    def record(self) -> bool:
+        return '--no-record' not in self.args
 
 
-def run_bringup(args: list[str], domain: int) -> tuple[int, dict[str, Any], list[int], str]:
-    """``eha run ARGS --json`` in this process; (exit code, result, receive times, stderr)."""
-    from eha_control.cli import run as bringup
+#: ``samples_per_message=1``: a message per sample, as before horizons (deadline and horizon
+#: as the default, so only the transport differs)
+M1 = ('eha_sim.samples_per_message=1',)
+FIFO_PRIORITY = 50  #: ``fifo``: the SCHED_FIFO priority of the plant and controller processes
+REALTIME_PHASES: dict[str, RunPhase] = {
+    'm1': RunPhase('M = 1, horizons, no recorder', M1, ('--no-record',)),
+    'm1_recorder': RunPhase('M = 1, horizons, recorder', M1),
+    'default': RunPhase('the default (config/eha.yaml), no recorder', (), ('--no-record',)),
+    'default_recorder': RunPhase('the default, recorder, case 1'),
+    'default_recorder_case2': RunPhase('the default, recorder, case 2', (), ('--case', '2')),
+    'default_stress': RunPhase('the default, recorder, stress-ng --cpu 2 beside it',
+                               stress=True),
+    'default_fifo': RunPhase(f'the default, recorder, SCHED_FIFO {FIFO_PRIORITY}', (),
+                             ('--realtime-priority', str(FIFO_PRIORITY))),
+    'default_one_process': RunPhase('the default in one process (eha_composed), no recorder',
+                                    (), ('--one-process', '--no-record')),
+    'emulator': RunPhase('the default, UDP driver + device emulator, no recorder', (),
+                         ('--plant', 'emulator', '--no-record')),
+}
+#: the keys of every realtime phase's figures (``realtime_comparison`` has them side by side)
+COMPARISON_KEYS = ('rms_e1_um', 'offline_rms_e1_um', 'rms_over_offline', 'published_pct',
+                   'samples_uncovered', 'samples_buffered', 'watchdog_trips', 'rtt_p99_us',
+                   'cpu_percent_total', 'first_sample_s', 'bag_complete')
 
-    cls = _period_monitor_class()
-    recv: list[int] = []
 
-    def factory(*a: Any, **k: Any) -> Any:
-        m = cls.__new__(cls)
-        m.recv_ns = recv
-        m.__init__(*a, **k)
-        return m
-
-    saved = bringup.Monitor, os.environ.get('ROS_DOMAIN_ID')
-    # real files: the EventsExecutor calls faulthandler.enable(), which needs a fileno
-    out = tempfile.TemporaryFile('w+', encoding='utf-8')
-    err = tempfile.TemporaryFile('w+', encoding='utf-8')
-    os.environ['ROS_DOMAIN_ID'] = str(domain)
-    bringup.Monitor = factory  # type: ignore[assignment, misc]
+def cpu_quota_cores() -> float | None:
+    """The CPU throughput this process's cgroup allows (cgroup v2 ``cpu.max`` of its own
+    group and its parents, v1 ``cpu.cfs_quota_us``), in cores; None without a quota (as under
+    ``robot-class``, which sets one)."""
+    best: float | None = None
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            rc = bringup.main([*args, '--json'])
-    finally:
-        bringup.Monitor = saved[0]  # type: ignore[misc]
-        if saved[1] is None:
-            os.environ.pop('ROS_DOMAIN_ID', None)
-        else:
-            os.environ['ROS_DOMAIN_ID'] = saved[1]
-    out.seek(0)
-    err.seek(0)
-    text, err_text = out.read(), err.read()
-    out.close()
-    err.close()
+        lines = Path('/proc/self/cgroup').read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        _hier, ctrls, rel = line.split(':', 2)
+        if ctrls == '':
+            base = Path('/sys/fs/cgroup')
+            d = base / rel.lstrip('/')
+            while True:
+                try:
+                    quota, period = (d / 'cpu.max').read_text().split()
+                    if quota != 'max':
+                        c = int(quota) / int(period)
+                        best = c if best is None else min(best, c)
+                except (OSError, ValueError):
+                    pass
+                if d == base or base not in d.parents:
+                    break
+                d = d.parent
+        elif 'cpu' in ctrls.split(','):
+            d = Path('/sys/fs/cgroup') / ctrls / rel.lstrip('/')
+            with contextlib.suppress(OSError, ValueError):
+                q = int((d / 'cpu.cfs_quota_us').read_text())
+                per = int((d / 'cpu.cfs_period_us').read_text())
+                if q > 0:
+                    best = q / per if best is None else min(best, q / per)
+    return best
+
+
+def _stress_start(duration: float) -> tuple[list[subprocess.Popen[bytes]], str]:
+    """Two CPU hogs for ``duration`` s: ``stress-ng --cpu 2`` when it is installed, else two
+    Python busy loops (the same load shape)."""
+    import shutil
+
+    t = f'{math.ceil(duration)}s'
+    if shutil.which('stress-ng'):
+        p = subprocess.Popen(['stress-ng', '--cpu', '2', '--timeout', t, '--quiet'],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
+        return [p], 'stress-ng --cpu 2'
+    code = f'import time\nend = time.monotonic() + {duration}\nwhile time.monotonic() < end: pass'
+    procs = [subprocess.Popen([sys.executable, '-c', code], start_new_session=True)
+             for _ in range(2)]
+    return procs, 'two python busy loops (stress-ng not installed)'
+
+
+def _eha_run(args: list[str], timeout: float) -> tuple[int, dict[str, Any], str]:
+    """``eha run ARGS --json`` in its own process on a free domain: (exit code, its JSON,
+    the end of its stderr)."""
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(_free_domain())
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    cmd = [sys.executable, '-m', 'eha_control.cli.main', 'run', *args, '--json']
     try:
-        result = json.loads(text[text.index('{'):])
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout,
+                           check=False)
+    except subprocess.TimeoutExpired as exc:
+        err = exc.stderr.decode(errors='replace') if isinstance(exc.stderr, bytes) else ''
+        return -1, {'status': 'bench timeout'}, err
+    try:
+        res = json.loads(r.stdout[r.stdout.index('{'):])
     except ValueError:
-        result = {}
-    return rc, result, recv, err_text
+        res = {}
+    return r.returncode, res, r.stderr
 
 
-_LOOP_NODES = ('eha_sim', 'eha_controller', 'eha_reference')
+_twins: dict[str, dict[str, Any]] = {}
 
 
-def measure_realtime(duration: float, record: bool, tmp: Path, one_process: bool = False,
-                     priority: int = 0, delay: int | None = None) -> dict[str, Any]:
+def offline_twin(args: list[str], duration: float) -> dict[str, Any]:
+    """``offline.simulate`` with the parameters ``eha run ARGS`` resolves to (the same seed,
+    case and loop timing): the RMS the live run is judged against.  Cached per parameters."""
+    from eha_control.analysis import offline
+    from eha_control.cli import run as eha_run
+
+    plan = eha_run.resolve(eha_run.build_parser().parse_args([*args, '--duration',
+                                                              f'{duration:g}']))
+    key = json.dumps([plan.values, duration], sort_keys=True, default=str)
+    if key not in _twins:
+        r = offline.simulate(plan.values, duration, delay=plan.values['eha_sim']['command_delay'])
+        _twins[key] = {'rms_e1_um': _r(r.metrics['rms_e1_m'] * 1e6, 3),
+                       'stable': bool(r.metrics['stable']),
+                       'samples_per_message': plan.timing.batch,
+                       'command_delay': plan.values['eha_sim']['command_delay'],
+                       'horizon': plan.timing.horizon}
+    return _twins[key]
+
+
+def measure_run(phase: RunPhase, duration: float, tmp: Path) -> dict[str, Any]:
+    """One realtime phase (see ``REALTIME_PHASES``) and its offline twin."""
     args = ['--mode', 'realtime', '--duration', f'{duration:g}']
-    args += ['--delay', str(delay)] if delay is not None else []
-    args += ['--one-process'] if one_process else []
-    args += ['--realtime-priority', str(priority)] if priority else []
-    bag = tmp / f'bag_{time.monotonic_ns()}'
-    args += ['--bag', str(bag)] if record else ['--no-record']
-    rc, res, recv, err = run_bringup(args, _free_domain())
-    import numpy as np
-
-    periods = np.diff(np.asarray(recv, dtype=np.int64)).tolist() if len(recv) > 1 else []
-    p = _percentiles_us(periods)
-    cpu = {n: _r(v, 1) for n, v in (res.get('cpu_percent') or {}).items()}
-    loop = [cpu.get(n) for n in (('eha_composed',) if one_process else _LOOP_NODES)]
-    us = (lambda v: None if v is None else round(v * 1e6, 1))  # noqa: E731
-    out = {
+    for s in phase.sets:
+        args += ['--set', s]
+    args += list(phase.args)
+    twin = offline_twin(args, duration)
+    if phase.record:
+        args += ['--bag', str(tmp / f'bag_{time.monotonic_ns()}')]
+    hogs: list[subprocess.Popen[bytes]] = []
+    stress = None
+    if phase.stress:
+        hogs, stress = _stress_start(duration + 30.0)
+    try:
+        rc, res, err = _eha_run(args, timeout=120.0 + 4.0 * duration)
+    finally:
+        _stop_procs(hogs)
+    us = (lambda v: None if v is None else _r(v * 1e6, 1))
+    rms = res.get('rms_e1_m')
+    planned, published = res.get('samples_planned'), res.get('samples_published')
+    lag = res.get('recorder_lag_s') or {}
+    out: dict[str, Any] = {
+        'what': phase.what,
         'status': res.get('status'),
         'exit_code': rc,
-        'samples': res.get('sim_samples'),
+        'stable': res.get('stable'),
+        'rms_e1_um': _r(rms * 1e6, 2) if isinstance(rms, float) else None,
+        'offline_rms_e1_um': twin['rms_e1_um'],
+        'rms_over_offline': (_r(rms * 1e6 / twin['rms_e1_um'], 3)
+                             if isinstance(rms, float) and twin['rms_e1_um'] else None),
+        'samples_per_message': res.get('samples_per_message'),
+        'command_delay': res.get('delay'),
+        'horizon': res.get('horizon'),
+        'samples_planned': planned,
+        'samples_published': published,
+        'published_pct': (_r(100.0 * published / planned, 3)
+                          if isinstance(planned, int) and isinstance(published, int) and planned
+                          else None),
+        **{k: res.get(k) for k in ('samples_fresh', 'samples_buffered', 'samples_uncovered',
+                                   'samples_idle', 'samples_safe', 'watchdog_trips',
+                                   'late_commands', 'late_wakeups', 'stroke_contacts')},
+        'max_wakeup_lateness_us': us(res.get('max_wakeup_lateness_s')),
         'loop_rate_hz': _r(res.get('rate_hz')),
-        'period_p50_us': _r(p['p50'], 1),
-        'period_p99_us': _r(p['p99'], 1),
-        'period_max_us': _r(p['max'], 1),
-        'periods_measured': len(periods),
         'rtt_p50_us': us(res.get('rtt_p50_s')),
         'rtt_p99_us': us(res.get('rtt_p99_s')),
         'rtt_max_us': us(res.get('rtt_max_s')),
-        'lost_commands': res.get('lost_commands'),
-        'missed_samples': res.get('missed_samples'),
-        'cpu_percent': cpu,
-        'cpu_percent_total': _r(sum(loop), 1) if all(v is not None for v in loop) else None,
-        'recorder': record,
-        'one_process': one_process,
+        'first_sample_s': _r(res.get('first_sample_s'), 3),
+        'cpu_percent': {n: _r(v, 1) for n, v in (res.get('cpu_percent') or {}).items()},
+        'cpu_percent_total': _r(res.get('cpu_percent_total'), 1),
+        'recorder': phase.record,
+        'bag_complete': res.get('bag_complete') if phase.record else None,
+        'missing_by_topic': res.get('missing_by_topic') if phase.record else None,
+        'recorder_lag_p99_ms': (_r(lag['p99'] * 1e3, 2) if isinstance(lag, dict)
+                                and isinstance(lag.get('p99'), float) else None),
         'realtime_priority': res.get('realtime_priority', 0),
-        'command_delay': res.get('delay'),
-        'rms_e1_um': _r(res['rms_e1_m'] * 1e6, 2) if isinstance(res.get('rms_e1_m'), float)
-        else None,
-        #: the priority the sim's process runs at (0: normal; the node warns if refused)
-        'sim_realtime_priority_applied': res.get('sim_realtime_priority_applied'),
+        'realtime_priority_applied': res.get('realtime_priority_applied'),
     }
+    if stress:
+        out['stress'] = stress
     _phase_health(out, res, err)
     return out
 
 
 def measure_lockstep(duration: float, one_process: bool = False) -> dict[str, Any]:
-    rc, res, _, err = run_bringup(['--mode', 'lockstep', '--duration', f'{duration:g}',
-                                   '--no-record', *(['--one-process'] if one_process else [])],
-                                  _free_domain())
+    rc, res, err = _eha_run(['--mode', 'lockstep', '--duration', f'{duration:g}',
+                             '--no-record', *(['--one-process'] if one_process else [])],
+                            timeout=120.0 + 20.0 * duration)
     cpu = {n: _r(v, 1) for n, v in (res.get('cpu_percent') or {}).items()}
     out = {
         'status': res.get('status'),
         'exit_code': rc,
-        'samples': res.get('sim_samples'),
+        'samples': res.get('samples_published'),
         'lockstep_samples_per_s': _r(res.get('rate_hz'), 1),
         'cpu_percent': cpu,
         'one_process': one_process,
     }
     _phase_health(out, res, err)
     return out
-
-
-NODES_ONLY_SETTLE_S = 4.0  #: realtime_nodes_only: start-up left out of the CPU window [s]
 
 
 def _start_nodes(specs: list[Any], params_file: Path,
@@ -596,62 +722,6 @@ def _start_nodes(specs: list[Any], params_file: Path,
         procs.append(subprocess.Popen(spec.command(params_file), env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                       start_new_session=True))
-
-
-def measure_realtime_nodes_only(duration: float, tmp: Path) -> dict[str, Any]:
-    """The three node processes alone in realtime (see the module doc)."""
-    from eha_control import params as P
-    from eha_control.cli.bringup import ProcessSpec
-
-    summary = tmp / f'realtime_{time.monotonic_ns()}.json'
-    pf = Path(P.config_path('eha.yaml'))
-    total = duration + NODES_ONLY_SETTLE_S
-    specs = [ProcessSpec(n, exe, mod, []) for n, exe, mod in (
-        ('eha_controller', 'eha_controller_node', 'eha_control.ros.controller_node'),
-        ('eha_reference', 'eha_reference_node', 'eha_control.ros.reference_node'))]
-    specs.append(ProcessSpec('eha_sim', 'eha_sim_node', 'eha_sim.ros.sim_node',
-                             ['-p', f'eha_sim:duration:={total!r}',
-                              '-p', f'eha_sim:summary_file:={summary}']))
-    procs: list[subprocess.Popen[bytes]] = []
-    cpu0: list[float] = []
-    cpu1: list[float] = []
-    window = 0.0
-    deadline = time.monotonic() + 60.0 + 2.0 * total
-    try:
-        _start_nodes(specs, pf, procs)
-        t_start = time.monotonic()
-        while time.monotonic() < t_start + NODES_ONLY_SETTLE_S and not summary.exists():
-            time.sleep(0.05)
-        cpu0, t0 = [cpu_seconds(p.pid) for p in procs], time.monotonic()
-        while time.monotonic() < deadline and not summary.exists():
-            if any(p.poll() is not None for p in procs):
-                break
-            time.sleep(0.02)
-        cpu1, window = [cpu_seconds(p.pid) for p in procs], time.monotonic() - t0
-    except OSError:  # a process gone before its CPU time was read
-        pass
-    finally:
-        _stop_procs(procs)
-    try:
-        res = json.loads(summary.read_text(encoding='utf-8'))
-    except (OSError, ValueError):
-        return {'status': 'failed', 'exit_codes': [p.returncode for p in procs]}
-    # the sim must have been running over the whole window (it starts once it is up)
-    running = bool(cpu1) and res.get('wall_s') is not None and res['wall_s'] >= window - 0.1
-    cpu = ({s.name: _r(100.0 * (b - a) / window, 1) for s, a, b in zip(specs, cpu0, cpu1)}
-           if running and window > 0.0 else {})
-    return {
-        'status': 'complete' if res.get('done') and running else 'incomplete',
-        'samples': res.get('samples'),
-        'loop_rate_hz': _r(res.get('rate_hz'), 3),
-        'rtt_p50_us': None if res.get('rtt_p50_s') is None else _r(res['rtt_p50_s'] * 1e6, 1),
-        'rtt_p99_us': None if res.get('rtt_p99_s') is None else _r(res['rtt_p99_s'] * 1e6, 1),
-        'lost_commands': res.get('lost_commands'),
-        'missed_samples': res.get('missed_samples'),
-        'cpu_window_s': _r(window, 3),
-        'cpu_percent': cpu,
-        'cpu_percent_total': _r(sum(cpu.values()), 1) if cpu else None,
-    }
 
 
 def measure_lockstep_nodes_only(duration: float, one_process: bool,
@@ -729,44 +799,58 @@ def merge_runs(runs: list[Any]) -> Any:
 
 
 def _targets(r: dict[str, Any]) -> dict[str, Any]:
-    """The issue's targets on the default loop (``realtime``: three processes, delay 1,
-    normal scheduling); ``realtime_comparison`` has every realtime phase side by side."""
-    rt = r.get('realtime') or {}
-
+    """The targets of the live loop (issue #12) and of the earlier rounds, True/False/None
+    (None: the phase was not run).  CPU is judged in cores of the machine measured: under a
+    CPU quota (``robot-class``) ``cpu_percent_total_scaled`` is the figure."""
     def ok(v: Any, test: Any) -> bool | None:
         return None if v is None else bool(test(v))
 
-    return {
-        'realtime_1000hz_0.1pct': ok(rt.get('loop_rate_hz'), lambda v: abs(v - 1000) <= 1.0),
-        'realtime_0_lost': ok(rt.get('lost_commands'), lambda v: v == 0),
-        'rtt_p99_le_400us': ok(rt.get('rtt_p99_us'), lambda v: v <= 400),
-        'three_nodes_le_60pct': ok(rt.get('cpu_percent_total'), lambda v: v <= 60),
-        'lockstep_ge_5000': ok(r.get('lockstep_samples_per_s'), lambda v: v >= 5000),
-        'lockstep_one_process_ge_5000': ok(r.get('lockstep_samples_per_s_one_process'),
-                                           lambda v: v >= 5000),
-        'lockstep_nodes_only_ge_5000': ok(r.get('lockstep_nodes_only_samples_per_s'),
-                                          lambda v: v >= 5000),
-        'lockstep_nodes_only_one_process_ge_5000': ok(
-            r.get('lockstep_nodes_only_samples_per_s_one_process'), lambda v: v >= 5000),
-        'controller_step_le_3us': ok(r.get('controller_step_us'), lambda v: v <= 3),
-        'offline_ge_50x': ok(r.get('offline_realtime_factor'), lambda v: v >= 50),
-    }
+    def ph(name: str) -> dict[str, Any]:
+        return r.get(name) or {}
+
+    out: dict[str, Any] = {}
+    for name in ('default_recorder', 'default_recorder_case2'):
+        p = ph(name)
+        out[f'{name}_rms_le_2x_offline'] = ok(p.get('rms_over_offline'), lambda v: v <= 2.0)
+        out[f'{name}_published_ge_99.5pct'] = ok(p.get('published_pct'), lambda v: v >= 99.5)
+        out[f'{name}_0_uncovered'] = ok(p.get('samples_uncovered'), lambda v: v == 0)
+        out[f'{name}_cpu_le_100pct'] = ok(p.get('cpu_percent_total_scaled'),
+                                          lambda v: v <= 100.0)
+    out['m1_recorder_rms_le_5x_offline'] = ok(ph('m1_recorder').get('rms_over_offline'),
+                                              lambda v: v <= 5.0)
+    st = ph('default_stress')
+    out['stress_stable_rms_le_10x_offline'] = (
+        None if not st else bool(st.get('stable')) and ok(st.get('rms_over_offline'),
+                                                          lambda v: v <= 10.0) is True)
+    out['first_sample_le_2s'] = ok(ph('default_recorder').get('first_sample_s'),
+                                   lambda v: v <= 2.0)
+    lags = [p.get('recorder_lag_p99_ms') for p in map(ph, REALTIME_PHASES) if p.get('recorder')]
+    out['recorder_lag_p99_le_50ms'] = (None if not lags or None in lags
+                                       else all(v <= 50.0 for v in lags))
+    bags = [p.get('bag_complete') for p in map(ph, REALTIME_PHASES) if p.get('recorder')]
+    out['every_bag_complete'] = None if not bags or None in bags else all(bags)
+    out['emulator_rms_le_20um'] = ok(ph('emulator').get('rms_e1_um'), lambda v: v <= 20.0)
+    out['lockstep_ge_5000'] = ok(r.get('lockstep_samples_per_s'), lambda v: v >= 5000)
+    out['lockstep_nodes_only_ge_5000'] = ok(r.get('lockstep_nodes_only_samples_per_s'),
+                                            lambda v: v >= 5000)
+    out['controller_step_le_3us'] = ok(r.get('controller_step_us'), lambda v: v <= 3)
+    out['offline_ge_50x'] = ok(r.get('offline_realtime_factor'), lambda v: v >= 50)
+    return out
 
 
-_PHASES = ('pure', 'executors', 'realtime', 'realtime_recorder', 'realtime_one_process',
-           'realtime_fifo', 'realtime_delay2', 'realtime_delay2_fifo', 'realtime_nodes_only',
-           'lockstep', 'lockstep_one_process', 'lockstep_nodes_only')
-#: ``realtime_fifo``: the SCHED_FIFO priority of the plant and controller processes
-FIFO_PRIORITY = 50
+_PHASES = ('pure', 'executors', *REALTIME_PHASES, 'lockstep', 'lockstep_one_process',
+           'lockstep_nodes_only')
 _ROS_PHASES = _PHASES[1:]
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog='eha bench', description='measure the loop against its '
                                  'limits (realtime, lockstep, pure steps, executors); one JSON')
-    ap.add_argument('--duration', type=float, default=5.0, metavar='S',
-                    help='length of each realtime phase [s] (default 5); lockstep runs the '
+    ap.add_argument('--duration', type=float, default=10.0, metavar='S',
+                    help='length of each realtime phase [s] (default 10); lockstep runs the '
                     'same simulated time, the executor probe min(S, 2)')
+    ap.add_argument('--stress-duration', type=float, default=30.0, metavar='S',
+                    help='length of the default_stress phase [s] (default 30)')
     ap.add_argument('--runs', type=int, default=1, metavar='N',
                     help='repeat every phase N times and report medians (default 1)')
     ap.add_argument('--json', action='store_true', help='the JSON object on one line '
@@ -775,12 +859,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--skip', action='append', default=[], metavar='PHASE',
                     choices=_PHASES, help='leave a phase out (repeatable): '
                     + ', '.join(_PHASES))
+    ap.add_argument('--only', action='append', default=[], metavar='PHASE', choices=_PHASES,
+                    help='run only these phases (repeatable)')
     return ap
 
 
 def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     r: dict[str, Any] = {}
     skip = set(opts.skip)
+    if opts.only:
+        skip |= set(_PHASES) - set(opts.only)
     if opts.no_ros:
         skip |= set(_ROS_PHASES)
     if 'pure' not in skip:
@@ -788,29 +876,16 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         r.update(measure_pure_processes())
     if 'executors' not in skip:
         r['executors'] = measure_executors(min(opts.duration, 2.0))
-    if 'realtime' not in skip:
-        _err(f'realtime, no recorder: {opts.duration:g} s')
-        r['realtime'] = measure_realtime(opts.duration, False, tmp)
-    if 'realtime_recorder' not in skip:
-        _err(f'realtime with the recorder: {opts.duration:g} s')
-        r['realtime_recorder'] = measure_realtime(opts.duration, True, tmp)
-    if 'realtime_one_process' not in skip:
-        _err(f'realtime, one process (eha_composed), no recorder: {opts.duration:g} s')
-        r['realtime_one_process'] = measure_realtime(opts.duration, False, tmp,
-                                                     one_process=True)
-    if 'realtime_fifo' not in skip:
-        _err(f'realtime, three processes, SCHED_FIFO {FIFO_PRIORITY}: {opts.duration:g} s')
-        r['realtime_fifo'] = measure_realtime(opts.duration, False, tmp,
-                                              priority=FIFO_PRIORITY)
-    for name, prio in (('realtime_delay2', 0), ('realtime_delay2_fifo', FIFO_PRIORITY)):
-        if name not in skip:
-            _err(f'realtime, three processes, command delay 2 (delay_comp 2)'
-                 f'{f", SCHED_FIFO {prio}" if prio else ""}: {opts.duration:g} s')
-            r[name] = measure_realtime(opts.duration, False, tmp, priority=prio, delay=2)
-    if 'realtime_nodes_only' not in skip:
-        _err(f'realtime, the three nodes alone (no eha run, no monitor): {opts.duration:g} s '
-             f'(+ {NODES_ONLY_SETTLE_S:g} s start-up)')
-        r['realtime_nodes_only'] = measure_realtime_nodes_only(opts.duration, tmp)
+    quota = cpu_quota_cores()
+    scale = (os.cpu_count() or 1) / quota if quota else 1.0
+    for name, phase in REALTIME_PHASES.items():
+        if name in skip:
+            continue
+        d = opts.stress_duration if phase.stress else opts.duration
+        _err(f'{name}: {phase.what}: {d:g} s')
+        res = r[name] = measure_run(phase, d, tmp)
+        total = res.get('cpu_percent_total')
+        res['cpu_percent_total_scaled'] = _r(total * scale, 1) if total is not None else None
     if 'lockstep' not in skip:
         _err(f'lockstep: {opts.duration:g} simulated s')
         ls = measure_lockstep(opts.duration)
@@ -839,6 +914,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (opts.duration > 0 and math.isfinite(opts.duration)):
         _err(f'--duration must be > 0 s, got {opts.duration}')
         return 2
+    if not (opts.stress_duration > 0 and math.isfinite(opts.stress_duration)):
+        _err(f'--stress-duration must be > 0 s, got {opts.stress_duration}')
+        return 2
     if opts.runs < 1:
         _err(f'--runs must be >= 1, got {opts.runs}')
         return 2
@@ -853,11 +931,9 @@ def main(argv: list[str] | None = None) -> int:
             runs.append(_one_run(opts, Path(d)))
     result.update(merge_runs(runs))
     result['targets'] = _targets(result)
-    keys = ('loop_rate_hz', 'lost_commands', 'missed_samples', 'rtt_p50_us', 'rtt_p99_us',
-            'cpu_percent_total', 'rms_e1_um')
     result['realtime_comparison'] = {
-        n: {k: result[n].get(k) for k in keys} for n in _PHASES
-        if n.startswith('realtime') and isinstance(result.get(n), dict)}
+        n: {k: result[n].get(k) for k in (*COMPARISON_KEYS, 'cpu_percent_total_scaled')}
+        for n in REALTIME_PHASES if isinstance(result.get(n), dict)}
     result['machine']['load_average_at_end'] = [round(v, 2) for v in os.getloadavg()]
     result['bench_wall_s'] = round(time.monotonic() - t0, 1)
     if opts.runs > 1:
