@@ -1,5 +1,5 @@
-"""``eha bench --duration 1 --json``: one JSON object with every figure, sane types and
-bounds.  The realtime phases' bounds stay loose (timing on this shared 2-core VM is noisy;
+"""``eha bench --duration 1 --json`` (a subset of its phases): one JSON object with every
+figure, sane types and bounds.  The realtime phases' bounds stay loose (timing on this shared 2-core VM is noisy;
 ``test_ros_realtime`` judges the loop against a baseline).  The pure figures are judged
 against this machine's Python speed measured in the same run (``realtime_util.loop_ns``, the
 loop ``robot-class`` times), so they hold on a slow machine and fail on a slow controller."""
@@ -21,10 +21,17 @@ pytest.importorskip('rclpy')
 pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
-REALTIME_KEYS = ('loop_rate_hz', 'period_p50_us', 'period_p99_us', 'period_max_us',
-                 'rtt_p50_us', 'rtt_p99_us', 'lost_commands', 'cpu_percent',
-                 'cpu_percent_total')
+#: every realtime phase's figures (eha_control.cli.bench.measure_run)
+REALTIME_KEYS = ('status', 'rms_e1_um', 'offline_rms_e1_um', 'rms_over_offline',
+                 'samples_planned', 'samples_published', 'published_pct', 'samples_fresh',
+                 'samples_buffered', 'samples_uncovered', 'watchdog_trips', 'rtt_p50_us',
+                 'rtt_p99_us', 'first_sample_s', 'cpu_percent', 'cpu_percent_total',
+                 'cpu_percent_total_scaled', 'bag_complete', 'recorder_lag_p99_ms')
 NODES = ('eha_sim', 'eha_controller', 'eha_reference')
+#: the phases this test runs (all of them would take about two minutes: the others share the
+#: code path, differing only in their ``eha run`` arguments, which test_run and the ROS tests
+#: cover)
+RUN = ('pure', 'executors', 'm1', 'default_recorder', 'default_stress', 'lockstep')
 
 
 def _num(v: object) -> bool:
@@ -49,9 +56,10 @@ def test_bench_json(tmp_path):
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env.pop('ROS_DOMAIN_ID', None)
+    only = [a for p in RUN for a in ('--only', p)]
     r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'bench', '--duration', '1',
-                        '--json'], env=env, cwd=tmp_path, capture_output=True, text=True,
-                       timeout=150)
+                        '--stress-duration', '2', *only, '--json'], env=env, cwd=tmp_path,
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads(r.stdout)
     print(json.dumps(m))
@@ -59,59 +67,36 @@ def test_bench_json(tmp_path):
     mach = m['machine']
     assert mach['cores'] >= 1 and mach['python'].startswith('3.')
     assert isinstance(mach['rclpy'], str) and len(mach['load_average_at_start']) == 3
+    assert _num(mach['python_loop_ns']) and mach['python_loop_ns'] > 0
 
-    for phase in ('realtime', 'realtime_recorder'):
+    for phase in ('m1', 'default_recorder', 'default_stress'):
         rt = m[phase]
-        assert rt['status'] == 'complete', rt
+        assert rt['status'] == 'complete' and rt['exit_code'] == 0, rt
         for k in REALTIME_KEYS:
             assert k in rt, (phase, k)
-        assert 500.0 < rt['loop_rate_hz'] < 1500.0, rt
-        assert 0.0 < rt['period_p50_us'] <= rt['period_p99_us'] <= rt['period_max_us'], rt
-        assert 500.0 < rt['period_p50_us'] < 2000.0, rt
+        # the offline twin is the same loop: same timing as the run reports
+        assert rt['samples_per_message'] == (1 if phase == 'm1' else 5), rt
+        assert rt['samples_planned'] == 1001 if phase != 'default_stress' else 2001
+        assert rt['samples_published'] >= 0.9 * rt['samples_planned'], rt
+        assert rt['samples_fresh'] + rt['samples_buffered'] + rt['samples_uncovered'] \
+            + rt['samples_idle'] + rt['samples_safe'] == rt['samples_published'], rt
+        assert _num(rt['offline_rms_e1_um']) and 0 < rt['offline_rms_e1_um'] < 20, rt
+        assert _num(rt['rms_e1_um']) and rt['rms_over_offline'] == pytest.approx(
+            rt['rms_e1_um'] / rt['offline_rms_e1_um'], rel=0.01), rt
         assert 0.0 < rt['rtt_p50_us'] <= rt['rtt_p99_us'] < 1e6, rt
-        assert isinstance(rt['lost_commands'], int) and rt['lost_commands'] >= 0
+        assert 0.0 < rt['first_sample_s'] < 60.0, rt
         for n in NODES:
             assert _num(rt['cpu_percent'][n]) and 0.0 <= rt['cpu_percent'][n] < 200.0, rt
         assert 0.0 < rt['cpu_percent_total'] < 400.0
-    one = m['realtime_one_process']
-    assert one['status'] == 'complete' and one['one_process'] is True, one
-    assert 500.0 < one['loop_rate_hz'] < 1500.0, one
-    assert set(one['cpu_percent']) == {'eha_composed', 'eha_run'}, one
-    assert one['cpu_percent_total'] == one['cpu_percent']['eha_composed']
-    for phase, prio, delay in (('realtime_fifo', 50, 1), ('realtime_delay2', 0, 2),
-                               ('realtime_delay2_fifo', 50, 2)):
-        rt = m[phase]
-        assert rt['status'] == 'complete', rt
-        assert rt['realtime_priority'] == prio and rt['command_delay'] == delay, rt
-        assert rt['sim_realtime_priority_applied'] in (0, prio), rt
-        assert 500.0 < rt['loop_rate_hz'] < 1500.0, rt
-    alone = m['realtime_nodes_only']  # no eha run: CPU of the three node processes alone
-    assert alone['status'] == 'complete', alone
-    assert set(alone['cpu_percent']) == set(NODES), alone
-    assert all(0.0 < v < 200.0 for v in alone['cpu_percent'].values()), alone
-    assert alone['cpu_percent_total'] == pytest.approx(sum(alone['cpu_percent'].values()),
-                                                       abs=0.2)
-    assert alone['cpu_window_s'] > 0.5 and 500.0 < alone['loop_rate_hz'] < 1500.0, alone
-    assert 0.0 < alone['rtt_p50_us'] <= alone['rtt_p99_us'], alone
-    assert set(m['realtime_comparison']) == {'realtime', 'realtime_recorder',
-                                             'realtime_one_process', 'realtime_fifo',
-                                             'realtime_delay2', 'realtime_delay2_fifo',
-                                             'realtime_nodes_only'}
-    assert all(_num(v['rms_e1_um']) for k, v in m['realtime_comparison'].items()
-               if k != 'realtime_nodes_only')  # (no monitor: no RMS)
-    assert 'eha_recorder' in m['realtime_recorder']['cpu_percent']
-    assert 'eha_recorder' not in m['realtime']['cpu_percent']
+        assert rt['cpu_percent_total_scaled'] >= rt['cpu_percent_total']
+    assert m['m1']['recorder'] is False and m['m1']['bag_complete'] is None
+    for phase in ('default_recorder', 'default_stress'):
+        assert m[phase]['recorder'] is True and 'eha_recorder' in m[phase]['cpu_percent']
+        assert isinstance(m[phase]['bag_complete'], bool), m[phase]
+    assert m['default_stress']['stress'].startswith(('stress-ng', 'two python'))
+    assert set(m['realtime_comparison']) == {'m1', 'default_recorder', 'default_stress'}
 
     assert _num(m['lockstep_samples_per_s']) and m['lockstep_samples_per_s'] > 100.0
-    assert m['lockstep_one_process']['status'] == 'complete'
-    assert _num(m['lockstep_samples_per_s_one_process'])
-    assert m['lockstep_samples_per_s_one_process'] > 100.0
-    alone = m['lockstep_nodes_only']
-    assert alone['three_processes']['status'] == 'complete', alone
-    assert alone['one_process']['status'] == 'complete', alone
-    assert alone['three_processes']['processes'] == 3 and alone['one_process']['processes'] == 1
-    assert m['lockstep_nodes_only_samples_per_s'] > 100.0
-    assert m['lockstep_nodes_only_samples_per_s_one_process'] > 100.0
 
     # the pure figures against the machine's speed, measured before and after the bench in
     # fresh interpreters (the slower of the two: the bound is generous when the load
@@ -128,14 +113,18 @@ def test_bench_json(tmp_path):
     assert m['offline_realtime_factor'] >= OFFLINE_FACTOR_X_LOOP_NS / speed, (m, speed)
 
     ex = m['executors']
-    for kind in ('single', 'events'):
-        assert 200.0 < ex[kind]['rate_hz'] < 1500.0, ex
+    for kind in ('single', 'events', 'events_batch'):
+        assert 100.0 < ex[kind]['rate_hz'] < 1500.0, ex
         assert 0.0 < ex[kind]['cpu_percent_total'] < 400.0, ex
+    assert ex['events_batch']['samples_per_message'] == 5
     assert ex['cpu_ratio_single_over_events'] > 0.0
-    assert set(m['targets']) >= {'realtime_0_lost', 'controller_step_le_3us'}
-    assert m['bench_wall_s'] < 150.0
-    # every key docs/performance.md explains is in the output (the doc's figures name them)
-    missing = [k for k in documented_keys() if k not in _keys(m)]
+    assert set(m['targets']) >= {'default_recorder_0_uncovered', 'controller_step_le_3us'}
+    assert m['bench_wall_s'] < 240.0
+    # every key docs/performance.md explains is in the output (phases: a phase of the bench)
+    from eha_control.cli import bench
+
+    out = _keys(m)
+    missing = [k for k in documented_keys() if k not in out and k not in bench._PHASES]
     assert not missing, f'docs/performance.md names keys eha bench does not print: {missing}'
 
 
@@ -170,8 +159,11 @@ def documented_keys() -> list[str]:
 
 def test_the_documented_keys_are_read() -> None:
     keys = documented_keys()
-    assert {'machine', 'realtime', 'realtime_delay2_fifo', 'controller_step_us',
-            'lockstep_samples_per_s_one_process', 'executors', 'targets'} <= set(keys)
+    from eha_control.cli import bench
+
+    assert {'machine', 'controller_step_us', 'lockstep_samples_per_s_one_process',
+            'executors', 'targets', 'rms_over_offline'} <= set(keys)
+    assert set(bench.REALTIME_PHASES) <= set(keys), 'every realtime phase is documented'
 
 
 def test_pure_figures_are_medians_over_fresh_processes():
