@@ -235,8 +235,8 @@ def model(doc: Any) -> Verdict:
                     out[n][name] = v
     for node, values in own:
         schema = _schema_of(node)
-        if schema is None:
-            continue  # eha_recorder: the recorder checks its own
+        if schema is None:  # eha_recorder: its node-local parameters only
+            schema = {}
         for name, v in values.items():
             spec = schema.get(name) or node_local_spec(node, name)
             if name in ROS_STANDARD:

@@ -218,8 +218,8 @@ def load_params(path: str | Path | None, *,
     A node name with a wildcard (``/**``, ``/ns/*``, ``eha_*``) is shared: its values apply to
     every matching node that declares them, and must be declared by one of them.  Sections
     apply in this order: shared ones, then the node's own (in file order, the later wins).
-    ``eha_driver`` is checked against ``eha_sim``'s schema, ``eha_recorder``'s values by the
-    recorder itself.  A section for a node that is not one of this package's
+    ``eha_driver`` is checked against ``eha_sim``'s schema, ``eha_recorder`` (no schema section)
+    against its node-local parameters alone.  A section for a node that is not one of this package's
     (``schema.PACKAGE_NODES``) is an error naming the closest node (``eha_controler is no node
     of eha_joint; did you mean eha_controller?``): ROS ignores such a section, so a typo
     would run the defaults unseen.  With ``foreign`` (a list: the nodes, whose params file
@@ -271,12 +271,11 @@ def load_params(path: str | Path | None, *,
                 if node in out:
                     out[node][name] = v
     for node, values in per_node:  # each section checked whole; a later one wins
-        if node not in SCHEMA and node not in SECTION_OF:
-            continue  # eha_recorder: its own parameters, checked by the recorder node
+        schema = SCHEMA.get(SECTION_OF.get(node, node), {})  # eha_recorder: node-local only
         for name, value in values.items():
             if name in ROS_STANDARD:
                 _check_standard(node, name, value, source)
-            elif name in SCHEMA[SECTION_OF.get(node, node)]:
+            elif name in schema:
                 v = check(node, name, value, source)
                 if node in out:
                     out[node][name] = v

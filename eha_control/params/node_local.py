@@ -15,7 +15,8 @@ from typing import Any
 
 
 __all__ = ['CONTROLLER_EXTRAS', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL', 'PLANT_EXTRAS',
-           'REALTIME_PRIORITY', 'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS']
+           'REALTIME_PRIORITY', 'RECORDER_EXTRAS', 'RECORDER_PRIORITY_BELOW', 'REFERENCE_EXTRAS',
+           'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS', 'recorder_priority']
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,51 @@ REFERENCE_EXTRAS = (
           'needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
 )
 
+#: how far below the loop's SCHED_FIFO priority ``eha run`` puts the recorder's
+RECORDER_PRIORITY_BELOW = 10
+
+
+def recorder_priority(loop_priority: int) -> int:
+    """The recorder's SCHED_FIFO priority when the loop's nodes run at ``loop_priority``
+    (0: none).  Below the loop, so it never delays a sample; above every normal process
+    (the monitor, a build, ``stress-ng``), so the nodes' real-time threads are the only ones
+    that can hold it back.  A recorder under SCHED_OTHER beside SCHED_FIFO nodes that use
+    most of the machine lags by seconds and loses samples (issue 12: 2962 of 4815 lost)."""
+    return max(1, loop_priority - RECORDER_PRIORITY_BELOW) if loop_priority > 0 else 0
+
+
+#: every parameter of ``eha_recorder`` (all node-local: it has no section of the schema)
+RECORDER_EXTRAS = (
+    Extra('output_dir', '', "bag folder to create (must not exist); '' = bags/eha_<UTC time>"),
+    Extra('chunk_bytes', 65536, 'MCAP chunk size limit [bytes]; bounds what SIGKILL can lose',
+          1024, 16 * 1024 * 1024),
+    Extra('flush_period_s', 0.2, 'a received message reaches the file within this time [s]',
+          0.01, 10.0),
+    Extra('queue_depth', 0, 'reader history per topic: 0 keeps all (a recorder that falls '
+          'behind holds every sample DDS delivered until it writes it); N > 0 keeps the newest '
+          'N messages (older ones unwritten are dropped, and counted)', 0, 100000),
+    Extra('topics', [''], 'contract topic names to record; empty = all'),
+    Extra('params_file', '', "the run's params YAML, stored in the bag's custom_data; its "
+          'eha_sim.rate_hz is the sample period the recorder checks the series against'),
+    Extra('overrides', '', "the run's NODE.PARAM=VALUE overrides on top of params_file, "
+          "separated by ';' (eha run --set/--case/--seed/--delay), stored in the bag's "
+          'custom_data'),
+    Extra('match_timeout_s', 10.0, 'subscribe to sim/ground_truth after this long even if a '
+          'loop topic has no publisher yet [s]', 0.0, 600.0),
+    Extra('expect_samples', 0, 'on stop, keep draining (up to 4 s) until every series topic '
+          'holds this many distinct samples; 0 = unknown (drain until 0.2 s quiet)',
+          0, 2**31 - 1),
+    Extra('stop_after_s', 0.0, 'stop and close after this long; 0 = until SIGINT/SIGTERM [s]',
+          0.0, 1.0e6),
+    Extra('lag_warn_s', 0.05, 'realtime: warn when a message arrives more than this after '
+          'the stamp of its newest sample [s]', 1.0e-3, 60.0),
+    Extra('realtime_priority', 0, 'run every thread of the recorder (executor and DDS) under '
+          'SCHED_FIFO at this priority (1-98); eha run sets it 10 below the loop nodes\' when '
+          'they take one (eha_control.params.node_local.recorder_priority); 0: normal '
+          'scheduling.  Refused (no CAP_SYS_NICE or rtprio limit): the recorder warns and '
+          'runs on', 0, 98),
+)
+
 #: node name -> its node-local parameters by name
 NODE_LOCAL: dict[str, dict[str, Extra]] = {
     'eha_sim': {e.name: e for e in PLANT_EXTRAS},
@@ -112,4 +158,5 @@ NODE_LOCAL: dict[str, dict[str, Extra]] = {
     'eha_reference': {e.name: e for e in REFERENCE_EXTRAS},
     # the driver is a plant node: eha_sim's schema, the plant's and its own node-local ones
     'eha_driver': {e.name: e for e in PLANT_EXTRAS + DRIVER_EXTRAS},
+    'eha_recorder': {e.name: e for e in RECORDER_EXTRAS},
 }

@@ -64,6 +64,8 @@ class Spec:
             return 'true or false'
         if self.type is str:
             return 'a non-empty string'
+        if self.type is list:
+            return 'a list of strings'
         left = '(' if self.lo_open else '['
         lo = '-inf' if self.lo == -INF else f'{self.lo:g}'
         hi = 'inf' if self.hi == INF else f'{self.hi:g}'
@@ -242,6 +244,8 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
     ``node_local``: also accept the node's own parameters (``eha_control.params.node_local``).
     ``node`` may be ``eha_driver``: its section is checked against ``eha_sim``'s schema."""
     specs = SCHEMA.get(SECTION_OF.get(node, node))
+    if specs is None and node in NODE_LOCAL:  # eha_recorder: node-local parameters only
+        specs = {}
     if specs is None:
         near = closest(node, NODES, NODE_CUTOFF)
         msg = (f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
@@ -274,6 +278,9 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
             msg = f'{where} has the wrong type: expected {spec.range_text()}'
             raise ParamError(msg)
     elif not isinstance(value, spec.type):
+        msg = f'{where} has the wrong type: expected {spec.range_text()}'
+        raise ParamError(msg)
+    if spec.type is list and not all(isinstance(x, str) for x in value):
         msg = f'{where} has the wrong type: expected {spec.range_text()}'
         raise ParamError(msg)
     if spec.choices and value not in spec.choices:
