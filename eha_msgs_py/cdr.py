@@ -16,8 +16,8 @@ from typing import Any
 from eha_msgs_py.errors import ContractError, joint_index, require_finite
 
 __all__ = ['HorizonWriter', 'JointStateCdr', 'SeriesWriter', 'SignalSeriesWriter',
-           'StateSeriesWriter', 'StateWriter', 'TrajectoryCdr', 'clock_cdr', 'read_horizon_cdr',
-           'read_reference_cdr', 'read_signal_series_cdr', 'read_state_series_cdr',
+           'StateSeriesWriter', 'StateWriter', 'TrajectoryCdr', 'clock_cdr',
+           'read_diagnostics_cdr', 'read_horizon_cdr', 'read_reference_cdr', 'read_signal_series_cdr', 'read_state_series_cdr',
            'read_trajectory_cdr', 'trajectory_span']
 
 STATE_SERIES_NAME = 'joint_state_series'
@@ -442,3 +442,25 @@ def trajectory_span(data: bytes) -> tuple[int, int]:
         return stamp, r.u32()
 
     return _cdr('JointTrajectory', span, data)
+
+
+def read_diagnostics_cdr(data: bytes) -> tuple[int, list[tuple[int, str, str, str,
+                                                                dict[str, str]]]]:
+    """A serialized ``diagnostic_msgs/DiagnosticArray``: (header stamp_ns, [(level, name,
+    message, hardware_id, {key: value})]) (``/diagnostics``, read back from a bag)."""
+    def read(r: _Cdr) -> tuple[int, list[tuple[int, str, str, str, dict[str, str]]]]:
+        stamp = r.time_ns()
+        r.skip_string()  # frame_id
+        out = []
+        for _ in range(r.u32()):
+            level = r.body[r.off]
+            r.off += 1
+            name, message, hw = r.string(), r.string(), r.string()
+            values = {}
+            for _k in range(r.u32()):
+                key = r.string()
+                values[key] = r.string()
+            out.append((level, name, message, hw, values))
+        return stamp, out
+
+    return _cdr('diagnostic_msgs/DiagnosticArray', read, data)

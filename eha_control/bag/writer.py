@@ -119,6 +119,10 @@ class BagWriter:
         self._writer.write(connection, timestamp_ns, data)
         self.counts[connection.topic] += 1
 
+    def set_custom_data(self, key: str, value: str) -> None:
+        """``custom_data[key] = value`` in ``metadata.yaml`` (written at ``close``)."""
+        self._writer.set_custom_data(key, value)
+
     def flush(self) -> bool:
         """Close the chunk being filled (if any) and push it to the OS."""
         storage = self._writer.storage
