@@ -130,6 +130,34 @@ def bag_counts(bag: Path) -> dict[str, int]:
         return {c.topic: c.msgcount for c in reader.connections}
 
 
+def bag_samples(bag: Path) -> dict[str, tuple[int, list[int]]]:
+    """topic -> (samples, [stamp of each message]) of every series topic in the bag (counted
+    from the raw bytes with ``eha_msgs_py.cdr.trajectory_span``)."""
+    from rosbags.highlevel import AnyReader
+
+    from eha_msgs_py.cdr import trajectory_span
+    from eha_msgs_py.contract import SERIES_TOPICS
+
+    out: dict[str, tuple[int, list[int]]] = {}
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections
+                 if any(c.topic.endswith('/' + n) for n in SERIES_TOPICS)]
+        for conn, _t, raw in reader.messages(connections=conns):
+            stamp, n = trajectory_span(bytes(raw))
+            total, stamps = out.get(conn.topic, (0, []))
+            stamps.append(stamp)
+            out[conn.topic] = (total + n, stamps)
+    return out
+
+
+def recorder_summary(bag: Path) -> dict[str, Any]:
+    """The recorder's ``eha.recorder_summary`` from the bag's metadata.yaml."""
+    import yaml
+
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    return dict(json.loads(info['custom_data']['eha.recorder_summary']))
+
+
 def cpu_seconds(pid: int) -> float:
     """utime + stime of ``pid`` from /proc [s]."""
     fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()

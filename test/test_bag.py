@@ -125,12 +125,127 @@ def test_garbage_is_an_error_not_a_crash(tmp_path: Path):
     assert list(it) == [] and how['intact'] is False
 
 
+# --------------------------------------------------------------- the recorder's ledger
+def test_ledger_counts_samples_gaps_and_duplicates():
+    from eha_control.bag.ledger import SampleLedger
+
+    led = SampleLedger(1_000_000)
+    t = led.topic('joint_state_series')
+    assert led.add(t, 0, 5, 0) == 0
+    assert led.add(t, 5_000_000, 5, 0) == 0
+    assert led.add(t, 20_000_000, 5, 0) == 10  # samples 10..19 never came
+    assert led.add(t, 0, 5, 0) == 0  # a re-published first message (lockstep handshake)
+    assert led.add(t, 22_000_000, 5, 0) == 0  # overlaps 22..24, adds 25, 26
+    assert (t.samples, t.missing, t.gaps, t.largest_gap, t.duplicates) == (17, 10, 1, 10, 8)
+    assert t.next_ns == 27_000_000 and t.messages == 5
+    assert led.complete(17) and not led.complete(18)
+    assert led.missing_by_topic() == {'joint_state_series': 10}
+    assert led.lag.n == 0  # simulated-time stamps: no lag
+    with pytest.raises(ValueError, match='sample period must be > 0 ns'):
+        SampleLedger(0)
+
+
+def test_ledger_lag_is_receive_time_minus_the_newest_samples_stamp():
+    from eha_control.bag.ledger import LAG_BIN_NS, SampleLedger
+
+    led = SampleLedger(1_000_000)
+    t = led.topic('applied_current')
+    base = 1_700_000_000 * 10**9
+    for i in range(100):  # 5 samples per message, received 2 ms after the newest
+        led.add(t, base + 5_000_000 * i, 5, base + 5_000_000 * i + 4_000_000 + 2_000_000)
+    led.add(t, base + 500_000_000, 5, base + 504_000_000 + 900_000_000)  # 0.9 s late
+    s = led.lag.summary()
+    assert s['n'] == 101 and s['max'] == pytest.approx(0.9)
+    assert 2e-3 <= s['p50'] <= 2e-3 + LAG_BIN_NS * 1e-9 + 1e-12
+    assert s['p99'] <= 2e-3 + LAG_BIN_NS * 1e-9 + 1e-12 and led.lag.percentile(1.0) == pytest.approx(0.9)
+    assert t.last_lag_ns == 900_000_000
+
+
+def test_diagnostics_cdr_reader_reads_what_rclpy_writes():
+    pytest.importorskip('rclpy')
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.serialization import serialize_message
+
+    from eha_msgs_py.cdr import read_diagnostics_cdr
+    from eha_msgs_py.errors import ContractError
+
+    a = DiagnosticArray(status=[
+        DiagnosticStatus(level=b'\x02', name='eha_sim: loop', message='done',
+                         hardware_id='eha_sim', values=[KeyValue(key='samples_published',
+                                                                 value='501'),
+                                                        KeyValue(key='done', value='True')]),
+        DiagnosticStatus(level=b'\x01', name='x', message='ü', hardware_id='', values=[])])
+    a.header.stamp.sec, a.header.stamp.nanosec, a.header.frame_id = 5, 7, 'base'
+    data = serialize_message(a)
+    assert read_diagnostics_cdr(data) == (5_000_000_007, [
+        (2, 'eha_sim: loop', 'done', 'eha_sim', {'samples_published': '501', 'done': 'True'}),
+        (1, 'x', 'ü', '', {})])
+    with pytest.raises(ContractError, match='DiagnosticArray: malformed CDR'):
+        read_diagnostics_cdr(data[:30])
+
+
+def test_eha_run_gives_the_recorder_a_priority_below_the_loops():
+    from eha_control.cli.recording import recorder_args
+    from eha_control.params.node_local import RECORDER_PRIORITY_BELOW, recorder_priority
+
+    assert recorder_priority(0) == 0 and recorder_priority(50) == 50 - RECORDER_PRIORITY_BELOW
+    assert recorder_priority(3) == 1  # still real-time, still below the loop
+    args = recorder_args(Path('bag'), None, loop_priority=50)
+    assert f'eha_recorder:realtime_priority:={50 - RECORDER_PRIORITY_BELOW}' in args
+    assert not any('realtime_priority' in a for a in recorder_args(Path('bag'), None))
+
+
+def test_recorder_parameters_are_in_the_registry():
+    """issue 11: the recorder declares its parameters from params.node_local, like every
+    other node (no descriptors of its own)."""
+    import ast
+
+    from eha_control.params.node_local import NODE_LOCAL, RECORDER_EXTRAS
+
+    assert set(NODE_LOCAL['eha_recorder']) == {e.name for e in RECORDER_EXTRAS} >= {
+        'output_dir', 'chunk_bytes', 'flush_period_s', 'queue_depth', 'topics', 'params_file',
+        'overrides', 'match_timeout_s', 'expect_samples', 'stop_after_s', 'lag_warn_s',
+        'realtime_priority'}
+    src = (Path(__file__).resolve().parent.parent / 'eha_control' / 'ros' /
+           'recorder_node.py').read_text()
+    tree = ast.parse(src)
+    calls = {n.func.attr for n in ast.walk(tree) if isinstance(n, ast.Call)
+             and isinstance(n.func, ast.Attribute)}
+    assert 'declare_parameter' not in calls and 'ParameterDescriptor' not in src
+    for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)):
+        assert fn.end_lineno - fn.lineno + 1 <= 80, fn.name
+
+
+def test_params_files_check_the_recorders_section_against_the_registry(tmp_path: Path):
+    from eha_control.params import ParamError, load_params
+
+    f = tmp_path / 'p.yaml'
+    f.write_text('eha_recorder:\n  ros__parameters:\n    chunk_bytes: 4096\n'
+                 '    topics: [joint_state_series]\n    use_sim_time: false\n')
+    assert load_params(f) == load_params(None)  # valid, and nothing of the shared schema
+    for body, text in [('chunk_byte: 4096', 'unknown parameter eha_recorder.chunk_byte (did '
+                        'you mean chunk_bytes?)'),
+                       ('chunk_bytes: 10', 'eha_recorder.chunk_bytes = 10 is out of range'),
+                       ('topics: [a, 1]', 'expected a list of strings'),
+                       ('lag_warn_s: 1', 'has the wrong type: expected float')]:
+        f.write_text(f'eha_recorder:\n  ros__parameters:\n    {body}\n')
+        with pytest.raises(ParamError) as err:
+            load_params(f)
+        assert text in str(err.value), str(err.value)
+
+
 @pytest.mark.ros
 @pytest.mark.realtime
+@pytest.mark.slow
 def test_recorder_killed_with_sigkill_is_recovered_by_repair(tmp_path: Path):
+    """SIGKILL mid-run: ``repair`` keeps every complete chunk and what is lost is the tail
+    (at most a flush period and the chunk being filled).  The report of the repaired bag
+    finds no hole before the tail, takes the recorder's own counts from its last
+    /diagnostics, and cannot call the bag complete: the plant's final count is not in it."""
     pytest.importorskip('rclpy')
     from recording_helpers import (
         Procs,
+        bag_samples,
         free_domain,
         namespace,
         read_json_line,
@@ -140,14 +255,18 @@ def test_recorder_killed_with_sigkill_is_recovered_by_repair(tmp_path: Path):
     )
     from rosbags.highlevel import AnyReader
 
+    from eha_control.bag.run_data import load_run
+
     procs = Procs()
     chunk = 16384
     try:
         env, ns, bag = ros_env(free_domain()), namespace(), tmp_path / 'bag'
         rec = start_recorder(procs, env, ns, bag, tmp_path / 'rec.log',
-                             f'chunk_bytes:={chunk}', 'flush_period_s:=0.1')
-        pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--rate', '1000',
-                              '--forever', '--topics', 'joint_states,valve_command,'
+                             f'chunk_bytes:={chunk}', 'flush_period_s:=0.1',
+                             'match_timeout_s:=0.5', 'overrides:=eha_sim.samples_per_message=5')
+        pub = start_publisher(procs, env, ns, tmp_path / 'pub.log', '--batch', '5',
+                              '--forever', '--as-plant', '--topics',
+                              'joint_state_series,applied_current,valve_command,'
                               'controller_state')
         read_json_line(pub, 40.0)
         time.sleep(2.0)
@@ -163,10 +282,20 @@ def test_recorder_killed_with_sigkill_is_recovered_by_repair(tmp_path: Path):
     assert res['repaired']
     assert res['bytes_dropped'] <= chunk + 4096
     with AnyReader([bag]) as reader:
-        assert {c.topic for c in reader.connections} == set(sent['counts'])
+        assert {c.topic for c in reader.connections} - {'/diagnostics'} == set(sent['counts'])
         last = max(t for _, t, _ in reader.messages())
         for conn in reader.connections:
-            assert 1000 < conn.msgcount < sent['counts'][conn.topic]
+            if conn.topic != '/diagnostics':
+                assert 100 < conn.msgcount < sent['counts'][conn.topic]
     # what is lost is the tail: the bag reaches to within a flush period (+ VM stalls) of
-    # the kill
+    # the kill, and no message before that is missing
     assert killed_at - last < 1.0e9
+    for topic, (n, stamps) in bag_samples(bag).items():
+        assert all(b - a == 5_000_000 for a, b in zip(stamps, stamps[1:])), topic
+    run = load_run(bag)
+    f = run.facts
+    assert f['missing_by_topic'] == {'joint_state_series': 0, 'applied_current': 0,
+                                     'controller_state': 0}
+    assert f['samples_expected'] is None and 'lower bound' in f['samples_expected_source']
+    assert f['bag_complete'] is None  # nothing missing that the bag knows of; not provable
+    assert f['recorder'] is not None and 'did not close the bag' in f['recorder']['from']

@@ -96,8 +96,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     file's ``eha_sim`` section and ``--set eha_sim.*`` reach it) talking to ``eha_emulator``
     on ``device_port`` (the emulator runs the plant model of the same section).
 
-    ``expect_samples``: what the recorder waits for on stop (``joint_states`` samples; 0:
-    unknown).
+    ``expect_samples``: what the recorder waits for on stop (samples of each series topic;
+    0: unknown).  With ``realtime_priority`` the recorder runs under SCHED_FIFO below it.
 
     ``one_process``: the three nodes run in one ``eha_composed`` process (one executor;
     ``eha_sim.ros.composed``); its command line carries every node's ``-p node:name:=``
@@ -130,7 +130,7 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
                                  recording.RECORDER_MODULE,
                                  recording.recorder_args(record, params_file, texts,
-                                                         expect_samples),
+                                                         expect_samples, realtime_priority),
                                  subscribes_ground_truth=True))
         watchers += 1
     # --- end eha_recorder

@@ -6,8 +6,9 @@ Kept here so bring-up needs only three small, delimited calls:
   ``--no-record``;
 * ``bag_dir(opts)`` — the folder to record to (None with ``--no-record``); refuses an
   existing folder (rosbags never overwrites);
-* ``recorder_args(bag, params_file)`` — the ``eha_recorder`` node's ROS arguments (system-time
-  log times even in lockstep, so the bag's receive times are real latencies);
+* ``recorder_args(bag, params_file, ..., loop_priority)`` — the ``eha_recorder`` node's ROS
+  arguments (system-time log times even in lockstep, so the bag's receive times are real
+  latencies; SCHED_FIFO below the loop nodes' when they take one);
 * ``finish(bag, params_file, err)`` — after the nodes stopped: repair the bag if the
   recorder did not close it, write ``eha report``'s ``metrics.json`` and ``figure.png`` into
   ``BAG/report`` and print where everything is.  Never raises: a failed report is a warning.
@@ -60,11 +61,20 @@ def bag_dir(opts: argparse.Namespace) -> Path | None:
 
 
 def recorder_args(bag: Path, params_file: Path | None,
-                  overrides: Sequence[str] = (), expect_samples: int = 0) -> list[str]:
+                  overrides: Sequence[str] = (), expect_samples: int = 0,
+                  loop_priority: int = 0) -> list[str]:
     """ROS arguments for the recorder process (after ``--params-file FILE``); ``overrides``
-    (``NODE.PARAM=VALUE``, as ``eha run --set`` takes them) go into the bag with the file."""
+    (``NODE.PARAM=VALUE``, as ``eha run --set`` takes them) go into the bag with the file.
+    ``loop_priority``: the loop nodes' SCHED_FIFO priority; the recorder then runs under
+    SCHED_FIFO too, ``RECORDER_PRIORITY_BELOW`` below it (``node_local.recorder_priority``):
+    a normal process beside real-time nodes that keep the machine busy is starved and its
+    bag loses samples."""
+    from eha_control.params.node_local import recorder_priority
+
     args = ['-p', f'{RECORDER_NODE}:output_dir:={bag.resolve()}',
             '-p', f'{RECORDER_NODE}:use_sim_time:=false']
+    if recorder_priority(loop_priority):
+        args += ['-p', f'{RECORDER_NODE}:realtime_priority:={recorder_priority(loop_priority)}']
     if params_file is not None:
         args += ['-p', f'{RECORDER_NODE}:params_file:={Path(params_file).resolve()}']
     if expect_samples:

@@ -1,45 +1,59 @@
 """``eha_recorder`` — records every contract topic to a rosbag2 bag folder in MCAP storage.
 
 Raw (serialized) subscriptions on every topic of ``eha_msgs_py.contract.TOPICS`` (which
-includes ``/diagnostics`` and ``/clock``) with the contract's QoS, written as received into
-an MCAP file through rosbags (ros2msg schemas embedded, so Foxglove and ``ros2 bag`` can
-open it).  A topic appears in the bag from its first message.  The log time of a message
-is its receive time on the recorder's clock (system time unless ``use_sim_time``).
+includes ``/diagnostics`` and ``/clock``), written as received into an MCAP file through
+rosbags (ros2msg schemas embedded, so Foxglove and ``ros2 bag`` can open it).  A topic
+appears in the bag from its first message.  The log time of a message is its receive time on
+the recorder's clock (system time unless ``use_sim_time``).
+
+**Every sample.**  The series topics (``SERIES_TOPICS``: M samples per message) are counted
+sample by sample as they arrive (``eha_control.bag.ledger``):
+
+* the readers keep **all** history (``queue_depth`` 0, the default): a recorder that falls
+  behind holds every message DDS delivered until it has written it, instead of the newest
+  ``depth`` ones (a keep-last reader drops the oldest unwritten messages when a burst
+  arrives after a stall: that, and the writers' history, is where issue 12's bags lost
+  their samples).  What DDS could not deliver at all (the writer's history, ``WRITER_DEPTH``
+  messages of M samples, overwritten before this reader got them) is reported by DDS
+  (``message_lost``) and counted too;
+* **loss** shows as a gap in a topic's sample stamps (a reliable reader gets each writer's
+  messages in order, so a hole is never filled later): an ERROR line at once (then at most
+  once a second) with the counts by topic, an ERROR status on ``/diagnostics`` (which the bag
+  records), and the counts in the bag's ``custom_data`` (``eha.recorder_summary``);
+* **lag** (realtime): receive time minus the stamp of the message's newest sample.  Above
+  ``lag_warn_s`` a warning (at most once a second); above half of what the writers' history
+  covers (``WRITER_DEPTH`` x M sample periods) an ERROR: samples are about to be lost.  A
+  lagging recorder also loses the tail of a node that crashes (its writer takes the samples it
+  has not delivered with it), so the lag is reported (p50/p99/max) as well as the loss;
+* **scheduling**: SCHED_FIFO nodes that keep the machine busy starve a normal process
+  (issue 12: 2962 of 4815 samples missing).  ``realtime_priority`` puts every thread of the
+  recorder under SCHED_FIFO; ``eha run`` sets it below the loop nodes' priority when they
+  take one (``eha_control.params.node_local.recorder_priority``), so the recorder never
+  delays the loop and nothing else delays the recorder.
 
 Crash safety: SIGINT / SIGTERM close the bag (summary + ``metadata.yaml``) once the messages
 already on their way are in (recording goes on until 0.2 s without a message, at most 1 s;
-a second signal closes at once).  After SIGKILL
-``eha bag repair DIR`` rebuilds it; at most the chunk being filled is lost — a chunk is
-closed every ``chunk_bytes`` or every ``flush_period_s``, whichever comes first.
+with ``expect_samples`` until every series topic holds that many samples, at most 4 s; a
+second signal closes at once).  After SIGKILL ``eha bag repair DIR`` rebuilds it; at most the
+chunk being filled is lost — a chunk is closed every ``chunk_bytes`` or every
+``flush_period_s``, whichever comes first.
 
-Parameters (all read-only: they apply at start-up):
-
-* ``output_dir`` — bag folder to create (must not exist); '' = ``bags/eha_<UTC time>``.
-* ``chunk_bytes`` — MCAP chunk size limit [bytes].
-* ``flush_period_s`` — longest time a received message waits before reaching the file [s].
-* ``queue_depth`` — subscription queue depth (>= the contract's, so a stall of the recorder
-  of ``queue_depth`` samples loses nothing; reliability/durability are the contract's).
-* ``topics`` — contract topic names to record; empty = all of them.
-* ``params_file`` — the run's params YAML, stored in the bag's ``custom_data``
-  (``eha.params_yaml``) so ``eha report`` knows the limits the run used.
-* ``overrides`` — the run's ``NODE.PARAM=VALUE`` overrides, ``;``-separated, stored beside
-  the params file (``eha.overrides``).
-* ``expect_samples`` — on stop, keep draining (up to 4 s) until every per-sample topic holds
-  this many distinct samples (``eha run`` sets it in lockstep, where every planned sample is
-  published); 0: drain until 0.2 s without a message.
-* ``stop_after_s`` — stop and close after this long (0 = until SIGINT/SIGTERM) [s].
+Parameters: ``eha_control.params.node_local.RECORDER_EXTRAS`` (all read-only), among them
+``params_file`` (stored in the bag; its ``eha_sim.rate_hz`` and ``samples_per_message`` give
+the sample period the series are checked against) and ``expect_samples``.
 
 Start-up: the sim publishes sample 0 only once it counts the recorder's ``sim/ground_truth``
 subscription (``eha_sim.wait_for_subscribers``), but it cannot see the recorder's readers of
-the controller's topics, and a lockstep run of 500 samples can be over before discovery has
-matched them.  So the recorder subscribes to ``sim/ground_truth`` last: once every loop topic
+the controller's topics, and a lockstep run can be over before discovery has matched them.
+So the recorder subscribes to ``sim/ground_truth`` last: once every loop topic
 (``LOOP_TOPICS``) it records has a publisher matched for ``_MATCH_SETTLE_S``, or after
 ``match_timeout_s`` (default 10 s: a plant without some of them), and says which.
 """
 
 from __future__ import annotations
 
-import signal
+import json
+import os
 import sys
 import time
 from datetime import datetime, timezone
@@ -47,28 +61,27 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from eha_control.bag import BagError, BagWriter, contract_qos
+from eha_control.bag.ledger import SIM_TIME_MAX_NS, SampleLedger
+from eha_control.params.node_local import RECORDER_EXTRAS
+from eha_control.ros.parameters import ConfigError, declare_extras
+from eha_control.ros.runtime import Throttle, diagnostic_array, run_node
 from eha_msgs_py import contract as C
+from eha_msgs_py.cdr import trajectory_span
 from eha_msgs_py.contract import TOPICS, Topic
 
-__all__ = ['LOOP_TOPICS', 'RecorderNode', 'default_bag_dir', 'main']
+__all__ = ['LOOP_TOPICS', 'RecorderNode', 'default_bag_dir', 'main', 'run_timing']
 
 #: topics whose publishers the recorder waits for before subscribing to sim/ground_truth
-LOOP_TOPICS = (C.JOINT_STATES.name, C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name,
+LOOP_TOPICS = (C.JOINT_STATE_SERIES.name, C.VALVE_COMMAND.name, C.APPLIED_CURRENT.name,
                C.CONTROLLER_STATE.name, C.REFERENCE.name)
 #: longest wait on stop for expect_samples (covers one Fast DDS heartbeat period, 3 s)
 EXPECT_DRAIN_S = 4.0
-#: the per-sample topics ``expect_samples`` counts, and how many samples fewer each carries
-EXPECT_TOPICS = {C.JOINT_STATES.name: 0, C.GROUND_TRUTH.name: 0, C.VALVE_COMMAND.name: 0,
-                 C.CONTROLLER_STATE.name: 0, C.APPLIED_CURRENT.name: 1}
-_MATCH_SETTLE_S = 0.5  #: as bringup.Monitor: time for the writers to discover our readers too
-_MATCH_TIMEOUT_S = 10.0
+_MATCH_SETTLE_S = 0.5  #: as the monitor: time for the writers to discover our readers too
+_SUMMARY_KEY = 'eha.recorder_summary'
 
 
 def default_bag_dir(root: str | Path = 'bags') -> Path:
@@ -82,86 +95,123 @@ def default_bag_dir(root: str | Path = 'bags') -> Path:
     return path
 
 
-class RecorderNode(Node):
-    """Raw subscriptions -> ``BagWriter``; everything happens in the executor's thread."""
+def run_timing(params_file: str, overrides: str) -> tuple[int, int, list[str]]:
+    """(sample period [ns], samples per message, problems) of the run the recorder records:
+    ``params_file`` (or the package defaults) with the run's ``;``-separated overrides.
+    ``ConfigError`` if the file cannot be used; an override that does not apply is a problem
+    (returned, to be logged), not an error: the nodes are its judges."""
+    from eha_control.params import ParamError, load_params, parse_override
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__('eha_recorder', **kwargs)
-        ro = {'read_only': True}
-        self.declare_parameter('output_dir', '', ParameterDescriptor(
-            description="bag folder to create (must not exist); '' = bags/eha_<UTC time>",
-            **ro))
-        self.declare_parameter('chunk_bytes', 65536, ParameterDescriptor(
-            description='MCAP chunk size limit [bytes]; bounds what SIGKILL can lose',
-            integer_range=[IntegerRange(from_value=1024, to_value=16 * 1024 * 1024, step=1)],
-            **ro))
-        self.declare_parameter('flush_period_s', 0.2, ParameterDescriptor(
-            description='a received message reaches the file within this time [s]',
-            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=10.0)], **ro))
-        self.declare_parameter('queue_depth', 1000, ParameterDescriptor(
-            description='subscription queue depth (>= the contract depth of each topic)',
-            integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)], **ro))
-        self.declare_parameter('topics', [''], ParameterDescriptor(
-            description='contract topic names to record; empty = all', **ro))
-        self.declare_parameter('params_file', '', ParameterDescriptor(
-            description="the run's params YAML, stored in the bag's custom_data", **ro))
-        self.declare_parameter('overrides', '', ParameterDescriptor(
-            description="the run's NODE.PARAM=VALUE overrides on top of params_file, separated "
-            "by ';' (eha run --set/--case/--seed/--delay), stored in the bag's custom_data",
-            **ro))
-        self.declare_parameter('match_timeout_s', _MATCH_TIMEOUT_S, ParameterDescriptor(
-            description='subscribe to sim/ground_truth after this long even if a loop topic '
-            'has no publisher yet [s] (see the module doc, start-up)',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=600.0)], **ro))
-        self.declare_parameter('expect_samples', 0, ParameterDescriptor(
-            description='on stop, keep draining (up to 4 s) until every per-sample topic '
-            'holds this many distinct samples; 0 = unknown (drain until 0.2 s quiet)',
-            integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)], **ro))
-        self.declare_parameter('stop_after_s', 0.0, ParameterDescriptor(
-            description='stop and close after this long; 0 = until SIGINT/SIGTERM [s]',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0e6)], **ro))
-
-        p = {n: self.get_parameter(n).value for n in (
-            'output_dir', 'chunk_bytes', 'flush_period_s', 'queue_depth', 'topics',
-            'params_file', 'overrides', 'match_timeout_s', 'expect_samples', 'stop_after_s')}
-        self.expect_samples = int(p['expect_samples'])
-        #: distinct stamps (raw sec + nsec) per per-sample topic, for ``expect_samples``
-        self._stamps: dict[str, set[bytes]] = {}
-        self._match_timeout_s = float(p['match_timeout_s'])
-        self.stop_after_s = float(p['stop_after_s'])
-        wanted = [t for t in (p['topics'] or []) if t]
-        known = {t.name: t for t in TOPICS}
-        unknown = [t for t in wanted if t not in known]
-        if unknown:
-            msg = (f'parameter eha_recorder.topics: unknown topic(s) {unknown}; contract '
-                   f'topics are {sorted(known)}')
-            raise ValueError(msg)
-        self.topics: list[Topic] = [known[n] for n in wanted] if wanted else list(TOPICS)
-        out = Path(p['output_dir']) if p['output_dir'] else default_bag_dir()
-        custom = {'eha.recorder': f"chunk_bytes={p['chunk_bytes']} "
-                  f"flush_period_s={p['flush_period_s']} queue_depth={p['queue_depth']}",
-                  'eha.node_namespace': self.get_namespace()}
-        if p['params_file']:
-            try:
-                custom['eha.params_yaml'] = Path(p['params_file']).read_text()
-                custom['eha.params_file'] = str(p['params_file'])
-            except OSError as err:
-                msg = f"parameter eha_recorder.params_file: cannot read {p['params_file']}: {err}"
-                raise ValueError(msg) from None
-        if p['overrides']:
-            custom['eha.overrides'] = str(p['overrides'])
-        out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        values = load_params(params_file or None, foreign=[])
+    except ParamError as exc:
+        msg = f'parameter eha_recorder.params_file = {params_file!r}: {exc}'
+        raise ConfigError(msg) from None
+    problems = []
+    for text in (t for t in overrides.split(';') if t):
         try:
-            self.bag = BagWriter(out, chunk_bytes=int(p['chunk_bytes']), custom_data=custom)
-        except BagError as err:
-            msg = f'parameter eha_recorder.output_dir = {str(out)!r}: {err}'
-            raise BagError(msg) from None
-        self.bag_path = out
+            parse_override(text, values, node_local=True)
+        except ParamError as exc:
+            problems.append(f'override {text!r} not applied: {exc}')
+    sim = values['eha_sim']
+    return round(1e9 / sim['rate_hz']), int(sim['samples_per_message']), problems
+
+
+def _chosen_topics(names: list[str]) -> list[Topic]:
+    wanted = [t for t in (names or []) if t]
+    known = {t.name: t for t in TOPICS}
+    unknown = [t for t in wanted if t not in known]
+    if unknown:
+        msg = (f'parameter eha_recorder.topics: unknown topic(s) {unknown}; contract topics '
+               f'are {sorted(known)}')
+        raise ConfigError(msg)
+    return [known[n] for n in wanted] if wanted else list(TOPICS)
+
+
+def _open_bag(p: dict[str, Any], custom: dict[str, str]) -> tuple[BagWriter, Path]:
+    out = Path(p['output_dir']) if p['output_dir'] else default_bag_dir()
+    if p['params_file']:
+        try:
+            custom['eha.params_yaml'] = Path(p['params_file']).read_text()
+            custom['eha.params_file'] = str(p['params_file'])
+        except OSError as err:
+            msg = f"parameter eha_recorder.params_file: cannot read {p['params_file']}: {err}"
+            raise ConfigError(msg) from None
+    if p['overrides']:
+        custom['eha.overrides'] = str(p['overrides'])
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return BagWriter(out, chunk_bytes=int(p['chunk_bytes']), custom_data=custom), out
+    except (BagError, OSError) as err:
+        msg = f'parameter eha_recorder.output_dir = {str(out)!r}: {err}'
+        raise ConfigError(msg) from None
+
+
+def _scheduling() -> str:
+    """This process's scheduling policy and priority, as the kernel has it."""
+    try:
+        pol = os.sched_getscheduler(0)
+        prio = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        return 'unknown'
+    name = {getattr(os, 'SCHED_FIFO', -1): 'SCHED_FIFO', getattr(os, 'SCHED_RR', -1):
+            'SCHED_RR', getattr(os, 'SCHED_OTHER', -1): 'SCHED_OTHER'}.get(pol, str(pol))
+    return f'{name} {prio}' if prio else name
+
+
+class RecorderNode(Node):
+    """Raw subscriptions -> ``BagWriter`` + ``SampleLedger`` (see the module doc); everything
+    happens in the executor's thread."""
+
+    def __init__(self, args: list[str] | None = None, **kwargs: Any) -> None:
+        super().__init__('eha_recorder', **kwargs)
+        self.p = p = declare_extras(self, RECORDER_EXTRAS, args)
+        self.exit_code = 0
+        self.throttle = Throttle(1.0)
+        self.topics = _chosen_topics(list(p['topics']))
+        self.dt_ns, self.batch, problems = run_timing(p['params_file'], p['overrides'])
+        for text in problems:
+            self.get_logger().warning(text)
+        self.ledger = SampleLedger(self.dt_ns)
+        self.lost: dict[str, int] = {}  #: messages DDS reported lost, by topic
+        self.malformed: dict[str, int] = {}  #: series messages the span reader refused
+        self.expect_samples = int(p['expect_samples'])
+        self.stop_after_s = float(p['stop_after_s'])
+        self._lag_warn_ns = int(p['lag_warn_s'] * 1e9)
+        #: what the writers' history covers: WRITER_DEPTH messages of M samples
+        self.cover_ns = C.WRITER_DEPTH * self.batch * self.dt_ns
+        custom = {'eha.recorder': f"chunk_bytes={p['chunk_bytes']} flush_period_s="
+                  f"{p['flush_period_s']} queue_depth={p['queue_depth']} (0: keep all)",
+                  'eha.node_namespace': self.get_namespace(),
+                  'eha.sample_period_ns': str(self.dt_ns),
+                  'eha.samples_per_message': str(self.batch)}
+        if self.expect_samples:
+            custom['eha.expect_samples'] = str(self.expect_samples)
+        self.bag, self.bag_path = _open_bag(p, custom)
         sim = bool(self.get_parameter('use_sim_time').value)
         clock = self.get_clock()
         self._now = (lambda: clock.now().nanoseconds) if sim else time.time_ns
-        self._subs = []
-        self._depth = int(p['queue_depth'])
+        self._subscribe_all()
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._match_timer = (self.create_timer(0.05, self._check_matched, clock=steady)
+                             if self._deferred else None)
+        # steady clock: the flush must not depend on /clock (use_sim_time) ever arriving
+        self._flush_timer = self.create_timer(float(p['flush_period_s']), self.bag.flush,
+                                              clock=steady)
+        self.pub_diag = self.create_publisher(C.DIAGNOSTICS.type, C.DIAGNOSTICS.name,
+                                              C.DIAGNOSTICS.qos())
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self.started = time.monotonic()
+        self.get_logger().info(
+            f'recording {len(self.topics)} topics to {self.bag_path} (chunk {p["chunk_bytes"]} '
+            f'B, flush every {p["flush_period_s"]} s, reader history '
+            f'{"keep all" if not p["queue_depth"] else p["queue_depth"]}); series at '
+            f'{self.dt_ns * 1e-6:g} ms, {self.batch} samples per message (the writers\' history '
+            f'covers {self.cover_ns * 1e-9:g} s)')
+
+    # -- subscriptions ------------------------------------------------------------------
+    def _subscribe_all(self) -> None:
+        self._subs: list[Any] = []
         self._loop_subs: dict[str, Any] = {}
         self._deferred = [t for t in self.topics if t.name == C.GROUND_TRUTH.name]
         for topic in self.topics:
@@ -171,22 +221,28 @@ class RecorderNode(Node):
                     self._loop_subs[topic.name] = sub
         self._matched_since: float | None = None
         self._match_t0 = time.monotonic()
-        self._match_timer = (self.create_timer(0.05, self._check_matched,
-                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
-                             if self._deferred else None)
-        # steady clock: the flush must not depend on /clock (use_sim_time) ever arriving
-        self._flush_timer = self.create_timer(float(p['flush_period_s']), self.bag.flush,
-                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.started = time.monotonic()
-        self.get_logger().info(
-            f'recording {len(self.topics)} topics to {out} (chunk {p["chunk_bytes"]} B, '
-            f'flush every {p["flush_period_s"]} s)')
 
     def _subscribe(self, topic: Topic) -> Any:
+        from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
+        from rclpy.qos import HistoryPolicy
+
         qos = topic.qos()
-        qos.depth = max(qos.depth, self._depth)
-        sub = self.create_subscription(topic.type, topic.name, self._callback(topic), qos,
-                                       raw=True)
+        depth = int(self.p['queue_depth'])
+        if depth:
+            qos.depth = max(qos.depth, depth)
+        else:
+            qos.history = HistoryPolicy.KEEP_ALL
+        cb = self._callback(topic)
+
+        def on_lost(info: Any) -> None:
+            self._on_lost(topic.name, int(info.total_count_change))
+
+        try:
+            sub = self.create_subscription(
+                topic.type, topic.name, cb, qos, raw=True,
+                event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost))
+        except UnsupportedEventTypeError:  # an rmw without the event: gaps still show loss
+            sub = self.create_subscription(topic.type, topic.name, cb, qos, raw=True)
         self._subs.append(sub)
         return sub
 
@@ -197,12 +253,12 @@ class RecorderNode(Node):
             return
         now = time.monotonic()
         missing = [n for n, s in self._loop_subs.items() if s.get_publisher_count() < 1]
+        timeout = float(self.p['match_timeout_s'])
         if missing:
             self._matched_since = None
-            if now - self._match_t0 < self._match_timeout_s:
+            if now - self._match_t0 < timeout:
                 return
-            why = (f'after {self._match_timeout_s:g} s without a publisher on '
-                   f'{", ".join(missing)}')
+            why = f'after {timeout:g} s without a publisher on {", ".join(missing)}'
         else:
             if self._matched_since is None:
                 self._matched_since = now
@@ -223,39 +279,129 @@ class RecorderNode(Node):
         name = self.resolve_topic_name(topic.name)
         conn = None
 
-        def cb(data: bytes) -> None:
+        def write(t: int, data: bytes) -> None:
             nonlocal conn
-            t = now()
             if conn is None:
                 conn = bag.add_topic(name, topic.type_name, qos)
             bag.write(conn, t, data)
 
-        if topic.name not in EXPECT_TOPICS:
-            return cb
-        stamps = self._stamps.setdefault(topic.name, set())
+        if topic.name in C.SERIES_TOPICS:
+            return self._series_callback(topic.name, write)
+        return lambda data: write(now(), data)
 
-        def cb_sample(data: bytes) -> None:
-            cb(data)
-            stamps.add(bytes(data[4:12]))  # header.stamp, right after the CDR header
+    def _series_callback(self, name: str, write: Any) -> Any:
+        """``write`` plus the ledger: count the samples, see the gaps and the lag."""
+        ledger, now = self.ledger, self._now
+        led = ledger.topic(name)
+        add, dt, warn_ns = ledger.add, self.dt_ns, self._lag_warn_ns
 
-        return cb_sample
+        def cb(data: bytes) -> None:
+            t = now()
+            write(t, data)
+            try:
+                stamp, n = trajectory_span(data)
+            except C.ContractError as exc:  # (written as received all the same)
+                self._on_malformed(name, exc)
+                return
+            if add(led, stamp, n, t):
+                self._on_gap(name)
+            if stamp >= SIM_TIME_MAX_NS and t - stamp - (n - 1) * dt > warn_ns:
+                self._on_lag(name, t - stamp - (n - 1) * dt)
 
+        return cb
+
+    # -- saying so ----------------------------------------------------------------------
+    def _loss_text(self) -> str:
+        missing = {k: v for k, v in self.ledger.missing_by_topic().items() if v}
+        lost = {k: v for k, v in self.lost.items() if v}
+        parts = [f'{sum(missing.values())} samples missing in the stamp sequences ('
+                 + ', '.join(f'{k} {v}' for k, v in missing.items()) + ')'] if missing else []
+        if lost:
+            parts.append('DDS reported ' + ', '.join(f'{k} {v}' for k, v in lost.items())
+                         + ' messages lost before they reached this reader (the writers\' '
+                         'history no longer held them)')
+        return '; '.join(parts)
+
+    def _on_gap(self, name: str) -> None:
+        if self.throttle('loss'):
+            self.get_logger().error(f'SAMPLES LOST (bag incomplete): {self._loss_text()}; '
+                                    f'newest gap on {name}')
+
+    def _on_lost(self, name: str, count: int) -> None:
+        self.lost[name] = self.lost.get(name, 0) + count
+        if name in self.ledger.topics:
+            self.ledger.lost(self.ledger.topics[name], count)
+        if self.throttle('loss'):
+            self.get_logger().error(f'MESSAGES LOST (bag incomplete): {self._loss_text()}')
+
+    def _on_malformed(self, name: str, exc: Exception) -> None:
+        self.malformed[name] = self.malformed.get(name, 0) + 1
+        if self.throttle(f'malformed_{name}'):
+            self.get_logger().warning(f'{name}: a message the recorder cannot count '
+                                      f'({self.malformed[name]} so far; kept in the bag): {exc}')
+
+    def _on_lag(self, name: str, lag_ns: int) -> None:
+        if lag_ns > self.cover_ns // 2:
+            if self.throttle('lag_error'):
+                self.get_logger().error(
+                    f'recorder lag {lag_ns * 1e-6:.0f} ms on {name}: past half of the '
+                    f'{self.cover_ns * 1e-6:.0f} ms the writers\' history covers; samples will '
+                    'be lost (give the recorder CPU: realtime_priority, fewer messages)')
+        elif self.throttle('lag'):
+            self.get_logger().warning(
+                f'recorder lag {lag_ns * 1e-6:.1f} ms on {name} (> lag_warn_s '
+                f'{self._lag_warn_ns * 1e-6:g} ms); the writers\' history covers '
+                f'{self.cover_ns * 1e-6:.0f} ms')
+
+    def summary(self) -> dict[str, Any]:
+        """What the recorder saw: the ledger, DDS losses, scheduling (``eha.recorder_summary``)."""
+        out = self.ledger.summary()
+        out.update({'lost_messages_dds': dict(sorted(self.lost.items())),
+                    'malformed_messages': dict(sorted(self.malformed.items())),
+                    'messages_written': dict(sorted(self.bag.counts.items())),
+                    'samples_per_message': self.batch,
+                    'writer_history_covers_s': self.cover_ns * 1e-9,
+                    'lag_warn_s': self._lag_warn_ns * 1e-9,
+                    'realtime_priority': int(self.p['realtime_priority']),
+                    'realtime_priority_applied': getattr(self, 'realtime_priority_applied', 0),
+                    'scheduling': _scheduling(),
+                    'complete': not self._loss_text()})
+        return out
+
+    def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        s = self.summary()
+        loss = self._loss_text()
+        lag = s['lag_s'] or {}
+        values = {'samples': json.dumps({k: v['samples'] for k, v in s['topics'].items()}),
+                  'missing_by_topic': json.dumps(s['missing_by_topic']),
+                  'lost_messages_dds': json.dumps(s['lost_messages_dds']),
+                  'lag_p50_s': lag.get('p50'), 'lag_p99_s': lag.get('p99'),
+                  'lag_max_s': lag.get('max'), 'scheduling': s['scheduling']}
+        arr = diagnostic_array(self, f'SAMPLES LOST: {loss}' if loss else 'recording', values)
+        st = arr.status[0]
+        if loss:
+            st.level = DiagnosticStatus.ERROR
+        elif lag.get('p99') is not None and lag['p99'] > self._lag_warn_ns * 1e-9:
+            st.level = DiagnosticStatus.WARN
+            st.message = f'recording; lag p99 {lag["p99"] * 1e3:.0f} ms'
+        self.pub_diag.publish(arr)
+
+    # -- the end ------------------------------------------------------------------------
     def complete(self) -> bool:
-        """Every per-sample topic holds ``expect_samples`` distinct samples (less the ones
-        it has fewer of by design: no ``applied_current`` interval after the last sample)."""
-        n = self.expect_samples
-        return all(len(s) >= n - EXPECT_TOPICS[name] for name, s in self._stamps.items())
+        """Every series topic holds ``expect_samples`` distinct samples."""
+        return self.ledger.complete(self.expect_samples)
 
     def drain(self, executor: Any, stop: list[int], quiet_s: float = 0.2,
               max_s: float = 1.0, expect_max_s: float = EXPECT_DRAIN_S) -> None:
         """Keep recording what is already on its way until ``quiet_s`` without a message
         (at most ``max_s``; a second signal ends it at once).
 
-        With ``expect_samples``, until every per-sample topic holds that many (at most
-        ``expect_max_s``): samples dropped on the way (a full transport queue while this
-        process lagged) are repaired from the writers' history, and for the last ones, with
-        no later sample to show the gap, only the writer's periodic heartbeat (3 s in Fast
-        DDS) starts the repair."""
+        With ``expect_samples``, until every series topic holds that many (at most
+        ``expect_max_s``): samples dropped on the way are repaired from the writers' history,
+        and for the last ones, with no later sample to show the gap, only the writer's
+        periodic heartbeat (3 s in Fast DDS) starts the repair."""
         t0 = time.monotonic()
         last, quiet_since = sum(self.bag.counts.values()), t0
         while len(stop) < 2 and rclpy.ok():
@@ -270,62 +416,38 @@ class RecorderNode(Node):
             if complete and now - quiet_since >= quiet_s:
                 break
 
-    def done(self) -> bool:
+    @property
+    def finished(self) -> bool:
+        """``stop_after_s`` has passed (``run_node`` ends the spin)."""
         return self.stop_after_s > 0.0 and time.monotonic() - self.started >= self.stop_after_s
 
     def close(self) -> None:
-        """Stop recording and write the summary and metadata.yaml (idempotent)."""
+        """Stop recording; write the summary into the bag and close it (idempotent)."""
         for sub in self._subs:
             self.destroy_subscription(sub)
         self._subs = []
-        if not self.bag.closed:
-            self.bag.close()
-            total = sum(self.bag.counts.values())
-            per = ', '.join(f'{k} {v}' for k, v in sorted(self.bag.counts.items()))
-            self.get_logger().info(f'closed {self.bag_path}: {total} messages ({per})')
-
-
-def main(args: list[str] | None = None) -> None:
-    from rclpy.experimental import EventsExecutor
-    from rclpy.signals import SignalHandlerOptions
-
-    # Our own SIGINT/SIGTERM handlers only set a flag: the bag is never closed from inside a
-    # callback, and both signals end with the same clean close (summary + metadata.yaml).
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop: list[int] = []
-
-    def on_signal(signum: int, frame: Any) -> None:
-        stop.append(signum)
-
-    prev = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    node = None
-    code = 0
-    try:
-        try:
-            node = RecorderNode()
-        except (ValueError, BagError, ParameterException) as err:
-            rclpy.logging.get_logger('eha_recorder').fatal(f'invalid configuration: {err}')
-            code = 2
+        if self.bag.closed:
             return
-        executor = EventsExecutor()
-        executor.add_node(node)
-        # EventsExecutor.spin() without a timeout never fires timers: loop on spin_once.
-        while not stop and rclpy.ok() and not node.done():
-            executor.spin_once(timeout_sec=0.05)
-        # messages DDS already delivered (e.g. the last commands of a run) go in the bag too
-        node.drain(executor, stop)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in prev.items():
-            signal.signal(s, h)
-        if code:
-            sys.exit(code)
+        s = self.summary()
+        self.bag.set_custom_data(_SUMMARY_KEY, json.dumps(s, sort_keys=True))
+        self.bag.close()
+        total = sum(self.bag.counts.values())
+        per = ', '.join(f'{k} {v}' for k, v in sorted(self.bag.counts.items()))
+        lag = s['lag_s']
+        lag_text = (f'; lag p50/p99/max {lag["p50"] * 1e3:.1f}/{lag["p99"] * 1e3:.1f}/'
+                    f'{lag["max"] * 1e3:.1f} ms' if lag else '')
+        samples = ', '.join(f'{k} {v["samples"]}' for k, v in s['topics'].items())
+        self.get_logger().info(f'closed {self.bag_path}: {total} messages ({per}); samples '
+                               f'({samples}){lag_text}; {s["scheduling"]}')
+        loss = self._loss_text()
+        if loss:
+            self.get_logger().error(f'the bag is INCOMPLETE: {loss}')
+
+
+def main(args: list[str] | None = None) -> int:
+    """The ``eha_recorder_node`` console script."""
+    return run_node(lambda args: RecorderNode(args=args), args, 'eha_recorder')
 
 
 if __name__ == '__main__':  # pragma: no cover
-    main()
+    sys.exit(main())

@@ -123,7 +123,8 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
 
     The nodes are built in order (a ``ConfigError`` from any of them: exit code 2, the ones
     already built are destroyed); the loop ends on SIGINT/SIGTERM, at rclpy shutdown or
-    when any node sets ``finished``.  The exit code is the largest ``exit_code`` of them.
+    when any node sets ``finished``; then a node's ``drain(executor, stop)``, if it has one,
+    spins on until it is done or a second signal arrives (``stop`` holds the signals).  The exit code is the largest ``exit_code`` of them.
     Between nodes of one process Fast DDS delivers intra-process: a publication reaches the
     subscriber's callback through the executor's queue, with no thread hand-off.
     """
@@ -175,6 +176,10 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
         watch = [n for n in nodes if hasattr(n, 'finished')]  #: nodes that can end the run
         while rclpy.ok() and not stop and not any(n.finished for n in watch):
             executor.spin_once(timeout_sec=0.1)
+        for node in nodes:  # e.g. the recorder: what is already on its way goes in too
+            drain = getattr(node, 'drain', None)
+            if drain is not None:
+                drain(executor, stop)
         code = exit_code()
     except ConfigError as exc:
         rclpy.logging.get_logger(logger_name).fatal(f'invalid configuration: {exc}')
