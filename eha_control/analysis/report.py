@@ -2,36 +2,44 @@
 
 Reads any bag of this topic contract (lockstep or realtime sim, or a real actuator: no
 ``sim/ground_truth``), intact or half-written (a SIGKILL'd recorder's bag is scanned record by
-record; ``eha bag repair`` makes it whole), and writes into ``DIR`` (default ``BAG/report``):
+record; ``eha bag repair`` makes it whole), with ``eha_control.bag.run_data`` (the contract's
+CDR readers on the raw bytes; its module doc says how the samples are put on one grid), and
+writes into ``DIR`` (default ``BAG/report``):
 
 * ``metrics.json`` — the keys of ``eha sim --json`` that a bag can give
-  (``eha_control.core.metrics.compute_metrics``: ``rms_e1_m``, ``max_abs_e1_m`` over t >= 0.1 s,
-  ``peak_abs_u_A``, ``saturation_s``, ``mL_settle_s``, ``stable`` ...), plus message counts
-  per topic, gaps (missing samples, samples without a command, late commands), the loop rate
-  and latency percentiles from the stamps, and how the bag was read;
-* ``figure.png`` — ``eha_control.analysis.plots.paper_figure``: (a) x1, x1d (b) e1 (c) u, and, when
-  the bag has ground truth, (d) mL, mL_hat (e) tau_L, tau_L_hat.
+  (``eha_control.core.metrics.compute_metrics`` over the complete samples: ``rms_e1_m``,
+  ``max_abs_e1_m`` over t >= 0.1 s, ``peak_abs_u_A``, ``saturation_s``, ``mL_settle_s``,
+  ``stable`` ...), and what the bag holds:
 
-Per-sample series are joined on the sample stamp (the contract stamps every message with the
-sample it belongs to).  x1 is the noise-free ``sim/ground_truth`` position when the bag has it
-(as ``eha sim`` uses the true state), else the measured ``joint_states`` position.  t = 0 is
-the first sample (simulated time starts at 0 in lockstep mode).
-
-Latency: ``latency_stamp_to_command_s`` is the receive time of ``valve_command`` in the bag
-minus its stamp (= the stamp of the state it answers); it needs stamps and the recorder on
-the same clock, so it is null in lockstep (simulated-time stamps).  ``latency_state_to_command_s``
-is the receive time of the command minus that of its state, both on the recorder's clock:
-valid in every mode.  A command is *late* when that exceeds its deadline, ``command_delay``
-sample periods (realtime only: in lockstep the sim waits for every command, so
-``late_commands`` is null).
+  - ``bag_complete``: true when every sample the plant published (its final
+    ``/diagnostics``: ``samples_expected``) is in the bag on every series topic, false when
+    any is missing, null when the bag does not say how many were published and none is
+    missing between the first and the newest;
+  - ``missing_by_topic``: samples missing per series topic; ``series``: per topic messages,
+    expected, present, missing, duplicates, gaps and the largest;
+  - ``sources``: the samples by where their current came from (``applied_current``: fresh,
+    buffered, uncovered, idle, safe);
+  - ``recorder_lag_s``: p50/p90/p99/max of each series message's receive time minus its newest
+    sample's stamp (realtime; null in lockstep), ``recorder_lag_by_topic_s``,
+    ``recorder_lag_target_s`` (0.05, issue 12) and ``recorder_lag_ok`` (p99 within it);
+  - ``recorder``: what the recorder counted itself while running (gaps, DDS-reported losses,
+    its lag, its scheduling), from the bag's ``custom_data`` or its last ``/diagnostics``;
+  - ``latency_stamp_to_command_s`` (command receive time minus the stamp of the sample it
+    answers; realtime), ``latency_state_to_command_s`` (minus the receive time of the
+    message it answers; every mode), ``gaps`` (missing samples on any topic, the largest gap,
+    duplicates, late commands: later than ``command_delay`` periods, realtime), rates, message
+    counts, how the bag was read;
+* ``figure.png`` — ``eha_control.analysis.plots.paper_figure``: (a) x1, x1d (b) e1 (c) u, and,
+  when the bag has ground truth, (d) mL, mL_hat (e) tau_L, tau_L_hat; missing samples are gaps
+  in every line, and their intervals are shaded.
 
 The parameters (the limits used for ``saturation_s`` / ``stable``, ``i_max``, the position
-range, ``command_delay``) come from ``--params`` if given, else the params YAML the recorder
-stored in the bag (``eha.params_yaml``), else the package defaults; the run's own overrides
-(``eha run --set``/``--case``/``--seed``/``--delay``), stored beside it (``eha.overrides``),
-apply on top (``params_source`` says all of it).  matplotlib is optional: without it the
-figure is skipped and the JSON says so.  Exit: 0 stable, 1 unstable or no usable samples,
-2 bad usage or unreadable bag.
+range, ``command_delay``, the sample period) come from ``--params`` if given, else the params
+YAML the recorder stored in the bag (``eha.params_yaml``), else the package defaults; the
+run's own overrides (``eha run --set``/``--case``/``--seed``/``--delay``), stored beside it
+(``eha.overrides``), apply on top (``params_source`` says all of it).  matplotlib is
+optional: without it the figure is skipped and the JSON says so.  Exit: 0 stable, 1 unstable
+or no usable samples, 2 bad usage or unreadable bag.
 """
 
 from __future__ import annotations
@@ -106,9 +114,11 @@ def _title(path: Path, m: dict[str, Any]) -> str:
     gaps = m['gaps']
     late = (f", {gaps['late_commands']} late commands" if gaps['late_commands'] is not None
             else '')
+    lost = {k: v for k, v in m['missing_by_topic'].items() if v}
     head = (f"{path.name}: {m['mode']}, {m['samples_used']} samples, "
-            f"{'stable' if m['stable'] else 'UNSTABLE'}, {gaps['missing_samples']} missing "
-            f'samples{late}')
+            f"{'stable' if m['stable'] else 'UNSTABLE'}, "
+            + (f"MISSING (shaded): {', '.join(f'{k} {v}' for k, v in lost.items())}" if lost
+               else 'no sample missing') + late)
     return '\n'.join([head, ', '.join(parts)] + ([', '.join(est)] if est else []))
 
 
@@ -139,10 +149,16 @@ def write_report(bag: str | Path, out_dir: str | Path | None = None, *,
     else:
         from eha_control.analysis import plots
 
+        g = run.grid  # every sample, NaN where missing: lines break there, gaps shaded
+        a = g.arrays if g is not None else {
+            'x1': run.x1, 'x1d': run.x1d, 'u': run.u, 'mL': run.mL, 'mL_hat': run.mL_hat,
+            'tau': run.tau, 'tau_hat': run.tau_hat}
         try:
-            plots.paper_figure(png, run.t, run.x1, run.x1d, run.u, mL=run.mL,
-                               mL_hat=run.mL_hat, tau=run.tau, tau_hat=run.tau_hat,
-                               title=_title(bag, metrics), i_max=metrics['i_max_A'])
+            plots.paper_figure(png, g.t if g is not None else run.t, a['x1'], a['x1d'],
+                               a['u'], mL=a.get('mL'), mL_hat=a.get('mL_hat'),
+                               tau=a.get('tau'), tau_hat=a.get('tau_hat'),
+                               title=_title(bag, metrics), i_max=metrics['i_max_A'],
+                               gaps=g.missing_intervals if g is not None else ())
             metrics['plot'] = str(png)
         except plots.PlotUnavailable as err:
             metrics['plot_skipped'] = str(err)

@@ -60,10 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         if lat:
             print(f", state->command p50 {lat['p50'] * 1e3:.3f} ms p99 "
                   f"{lat['p99'] * 1e3:.3f} ms", end='')
-        late = (f"{g['late_commands']} late" if g['late_commands'] is not None
+        late = (f"{g['late_commands']} late commands" if g['late_commands'] is not None
                 else 'lateness n/a in lockstep')
-        print(f"; {g['missing_samples']} missing samples, {g['samples_without_command']} "
-              f'without command, {late}')
+        print(f'; {late}')
+        _print_loss(m)
         for topic, n in m['message_counts'].items():
             print(f'  {topic:<32} {n}')
         print(f"  metrics: {m['metrics_json']}")
@@ -71,6 +71,23 @@ def main(argv: list[str] | None = None) -> int:
     if m['samples_used'] == 0:
         return 1
     return 0 if m['stable'] else 1
+
+
+def _print_loss(m: dict) -> None:
+    """The bag's completeness, the sources of the currents and the recorder's lag."""
+    done = {True: 'complete', False: 'INCOMPLETE', None: 'completeness unknown'}
+    lost = {k: v for k, v in m['missing_by_topic'].items() if v}
+    print(f"  bag {done[m['bag_complete']]}: {m['samples_on_grid']} samples ("
+          f"{m['samples_expected_source']})"
+          + (': missing ' + ', '.join(f'{k} {v}' for k, v in lost.items()) if lost else ''))
+    if m['sources'] is not None:
+        print('  currents: ' + ', '.join(f'{v} {k}' for k, v in m['sources'].items()))
+    lag = m['recorder_lag_s']
+    if lag is not None:
+        ok = 'within' if m['recorder_lag_ok'] else 'OVER'
+        print(f"  recorder lag p50/p99/max {lag['p50'] * 1e3:.1f}/{lag['p99'] * 1e3:.1f}/"
+              f"{lag['max'] * 1e3:.1f} ms ({ok} the {m['recorder_lag_target_s'] * 1e3:g} ms "
+              'target for p99)')
 
 
 if __name__ == "__main__":  # pragma: no cover
