@@ -13,8 +13,8 @@ message.  Sample k is stamped ``first_stamp_ns + k / rate`` and its message goes
 newest sample is due (catching up after a stall).  ``--drop A:B`` leaves out the messages of
 samples A..B-1 on the series topics (a gap made on purpose); ``--as-plant`` publishes the
 plant's ``/diagnostics`` (``samples_published``, ``done`` at the end), so a report knows how
-many samples there were.  At the end it waits for every reader to acknowledge (at most
-``--linger`` s), prints one JSON line ``{"counts": {topic: messages}, "samples": {topic: n},
+many samples there were.  At the end it prints ``{"published": true}``, waits for every
+reader to acknowledge (at most ``--linger`` s), prints one JSON line ``{"counts": {topic: messages}, "samples": {topic: n},
 "first_stamp_ns": ..., ...}`` and exits 0.  SIGINT/SIGTERM stop publishing early and still
 print the counts.  ``max_late_s``: the latest a message went out after its newest sample was
 due (a publisher held up by a reader would show here).
@@ -161,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.as_plant:
         _diag(node, diag, k0, True)
     end_ns = time.monotonic_ns()
+    print(json.dumps({'published': True}), flush=True)  # (before waiting for the acks)
     from rclpy.duration import Duration
 
     acked = all(p.wait_for_all_acked(Duration(seconds=args.linger)) for _, p in pubs)

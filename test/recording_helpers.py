@@ -98,8 +98,10 @@ def start_publisher(procs: Procs, env: dict[str, str], ns: str, log: Path,
     return procs.start(argv, env, log)
 
 
-def read_json_line(p: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
-    """Next JSON line of ``p``'s stdout (blocking up to ``timeout`` seconds)."""
+def read_json_line(p: subprocess.Popen[str], timeout: float,
+                   published: bool = False) -> dict[str, Any]:
+    """Next JSON line of ``p``'s stdout (blocking up to ``timeout`` seconds); the
+    publisher's ``{"published": true}`` (end of publishing) only if ``published``."""
     import select
 
     assert p.stdout is not None
@@ -115,7 +117,7 @@ def read_json_line(p: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
             if not line:
                 msg = f'{p.args!r} exited with {p.wait()} without output'
                 raise RuntimeError(msg)
-            if line.startswith('{'):
+            if line.startswith('{') and (published or line.strip() != '{"published": true}'):
                 return dict(json.loads(line))
 
 
