@@ -165,7 +165,7 @@ def test_recorder_lag_percentiles_and_target(tmp_path: Path, run5):
     n_msgs = math.ceil(len(res.t) / 5)
     slow = {e: 120_000_000 for e in range(4, 5 * 40, 5)}  # 40 messages 120 ms late
     bag = write_run_bag(tmp_path / 'lag', res, mode='realtime', lag_ns=slow)
-    m = report.write_report(bag, tmp_path / 'out')
+    m = run_data.load_run(bag).facts  # (the keys metrics.json takes as they are)
     lag = m['recorder_lag_s']
     assert lag['n'] == 4 * n_msgs  # every message of the 4 series topics
     assert lag['p50'] == pytest.approx(0.301e-3, abs=2e-6)
@@ -175,7 +175,7 @@ def test_recorder_lag_percentiles_and_target(tmp_path: Path, run5):
     by = m['recorder_lag_by_topic_s']
     assert set(by) == set(SERIES) and all(v['n'] == n_msgs for v in by.values())
     fast = write_run_bag(tmp_path / 'fast', res, mode='realtime')
-    assert report.write_report(fast, tmp_path / 'o2')['recorder_lag_ok'] is True
+    assert run_data.load_run(fast).facts['recorder_lag_ok'] is True
 
 
 @pytest.mark.slow
