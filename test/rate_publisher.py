@@ -14,10 +14,10 @@ newest sample is due (catching up after a stall).  ``--drop A:B`` leaves out the
 samples A..B-1 on the series topics (a gap made on purpose); ``--as-plant`` publishes the
 plant's ``/diagnostics`` (``samples_published``, ``done`` at the end), so a report knows how
 many samples there were.  At the end it prints ``{"published": true}``, waits for every
-reader to acknowledge (at most ``--linger`` s), prints one JSON line ``{"counts": {topic: messages}, "samples": {topic: n},
-"first_stamp_ns": ..., ...}`` and exits 0.  SIGINT/SIGTERM stop publishing early and still
-print the counts.  ``max_late_s``: the latest a message went out after its newest sample was
-due (a publisher held up by a reader would show here).
+reader to acknowledge (at most ``--linger`` s), prints one JSON line ``{"counts": {topic:
+messages}, "samples": {topic: n}, "first_stamp_ns": ..., ...}`` and exits 0.  SIGINT/SIGTERM
+stop publishing early and still print the counts.  ``max_late_s``: the latest a message went
+out after its newest sample was due (a publisher held up by a reader would show here).
 """
 
 from __future__ import annotations

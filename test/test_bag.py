@@ -157,7 +157,8 @@ def test_ledger_lag_is_receive_time_minus_the_newest_samples_stamp():
     s = led.lag.summary()
     assert s['n'] == 101 and s['max'] == pytest.approx(0.9)
     assert 2e-3 <= s['p50'] <= 2e-3 + LAG_BIN_NS * 1e-9 + 1e-12
-    assert s['p99'] <= 2e-3 + LAG_BIN_NS * 1e-9 + 1e-12 and led.lag.percentile(1.0) == pytest.approx(0.9)
+    assert s['p99'] <= 2e-3 + LAG_BIN_NS * 1e-9 + 1e-12
+    assert led.lag.percentile(1.0) == pytest.approx(0.9)
     assert t.last_lag_ns == 900_000_000
 
 

@@ -234,9 +234,7 @@ def model(doc: Any) -> Verdict:
                 elif n in out:
                     out[n][name] = v
     for node, values in own:
-        schema = _schema_of(node)
-        if schema is None:  # eha_recorder: its node-local parameters only
-            schema = {}
+        schema = _schema_of(node) or {}  # eha_recorder: its node-local parameters only
         for name, v in values.items():
             spec = schema.get(name) or node_local_spec(node, name)
             if name in ROS_STANDARD:

@@ -270,7 +270,8 @@ def plant_count(diags: list[tuple[int, int, str, str, dict[str, str]]]
             int(kv['samples_published']) if kv['samples_published'].isdigit() else None)
         best = None if n is None else (0, n, kv.get('done') == 'True')
     if best is None:
-        return None, 'unknown (no plant /diagnostics in the bag): the grid ends at the newest sample'
+        return None, ('unknown (no plant /diagnostics in the bag): the grid ends at the newest '
+                      'sample')
     if best[2]:
         return best[1], 'the plant\'s final /diagnostics (its samples at the end of the run)'
     return best[1], ('the plant\'s last /diagnostics before the bag ends (the run did not '
