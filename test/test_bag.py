@@ -194,6 +194,14 @@ def test_eha_run_gives_the_recorder_a_priority_below_the_loops():
     args = recorder_args(Path('bag'), None, loop_priority=50)
     assert f'eha_recorder:realtime_priority:={50 - RECORDER_PRIORITY_BELOW}' in args
     assert not any('realtime_priority' in a for a in recorder_args(Path('bag'), None))
+    from eha_control.cli.bringup import process_specs  # what eha run starts
+
+    for loop, want in ((50, 40), (0, None)):
+        specs = process_specs({}, lockstep=False, duration=1.0, summary_file=Path('s.json'),
+                              record=Path('bag'), realtime_priority=loop)
+        rec = next(s for s in specs if s.name == 'eha_recorder')
+        got = [a for a in rec.ros_args if 'realtime_priority' in a]
+        assert got == ([f'eha_recorder:realtime_priority:={want}'] if want else []), got
 
 
 def test_recorder_parameters_are_in_the_registry():
