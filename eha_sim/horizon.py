@@ -16,7 +16,8 @@ device's clock: the buffer never looks at when the host process got round to ask
 * **uncovered** if none covers k: the watchdog trips and latches 0 A until a horizon that
   answers a sample at or after the trip covers a sample (a command sent before the trip, taken
   from a queue after it, proves nothing about the controller now);
-* **idle** before the first horizon ever arrived (0 A, the watchdog not yet armed);
+* **idle** before the first horizon ever arrived, and for the samples before that horizon's
+  first one (0 A, the watchdog not yet armed: no command was ever meant for them);
 * **safe** while the device is disabled (``disable()``: the plant's e-stop or a driver
   fault; 0 A, every horizon held dropped, until ``enable()``).
 
@@ -81,6 +82,7 @@ class HorizonBuffer:
         self.held: list[Horizon] = []  #: newest last
         self.disabled = False
         self.armed = False  #: a horizon has arrived
+        self.arm_sample = 0  #: the first sample of the first horizon: the watchdog's start
         self.tripped = False
         self.trip_sample: int | None = None  #: the sample the watchdog tripped at
         self.trips = 0
@@ -97,7 +99,8 @@ class HorizonBuffer:
         held.append(Horizon(answered, first, tuple(currents), rx_ns))
         if len(held) > self.keep:
             del held[0]
-        self.armed = True
+        if not self.armed:
+            self.armed, self.arm_sample = True, first
         return True
 
     def disable(self) -> None:
@@ -119,7 +122,7 @@ class HorizonBuffer:
         if self.disabled:
             self.counts[SAFE] += 1
             return self.zero, SAFE
-        if not self.armed:
+        if not self.armed or k < self.arm_sample:
             self.counts[IDLE] += 1
             return self.zero, IDLE
         timeout = self.timeout_ns

@@ -118,7 +118,12 @@ class PlantLoop:
         return k if last is None else min(k, last)
 
     def ready(self, k: int) -> bool:
-        """Lockstep: the command due for sample ``k`` has arrived (or none is due yet)."""
+        """Lockstep: the command due for sample ``k`` has arrived (or none is due yet), and
+        no sample after the first message before the first command (the handshake: a
+        controller still starting would otherwise miss the messages a short deadline lets
+        out before it answers)."""
+        if self.newest_answered < 0:
+            return k < self.timing.batch
         e = due_sample(k, self.timing.delay, self.timing.batch)
         return e < 0 or self.newest_answered >= e
 

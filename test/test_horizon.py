@@ -29,25 +29,26 @@ def test_fresh_then_buffered_then_uncovered_and_latched():
     assert dev.current_for(0, 0) == (0.0, IDLE)
     # the command answering message 0..4 arrives at 6 ms, covers samples 8..19
     dev.receive(4, 8, [0.1 + 0.01 * i for i in range(12)], 6 * MS)
-    assert dev.current_for(7, 7 * MS) == (0.0, UNCOVERED)  # nothing covers 7: armed, trips
+    # 7 comes before that first horizon's first sample: no command was meant for it
+    assert dev.current_for(7, 7 * MS) == (0.0, IDLE) and dev.trips == 0
+    assert dev.current_for(8, 8 * MS) == (pytest.approx(0.1), FRESH)
+    # 17 ms: the only horizon is 11 ms old (> 10 ms): uncovered, the watchdog trips
+    assert dev.current_for(17, 17 * MS) == (0.0, UNCOVERED)
     assert dev.trips == 1 and dev.tripped
-    # the command for message 0..4 answers sample 4 < the trip's 7: it cannot clear the trip
-    assert dev.current_for(8, 8 * MS) == (0.0, UNCOVERED)
-    # a command answering message 5..9 (sample 9 >= the trip) clears it from its first
-    # sample on; before that, only the older one covers 12, and it cannot
-    dev.receive(9, 13, [0.2 + 0.01 * i for i in range(12)], 11 * MS)
-    assert dev.current_for(12, 12 * MS) == (0.0, UNCOVERED) and dev.tripped
-    assert dev.current_for(13, 13 * MS) == (pytest.approx(0.2), FRESH)
+    # commands answering samples before the trip (9, 14), taken after it, cannot clear it
+    dev.receive(9, 13, [0.2] * 12, 18 * MS)
+    assert dev.current_for(18, 18 * MS) == (0.0, UNCOVERED)
+    dev.receive(14, 18, [0.3] * 12, 19 * MS)
+    assert dev.stale_after_trip == 2
+    # one answering sample 19 >= the trip's 17 clears it from its first sample (23) on;
+    # before that only the older ones cover 22, and they cannot
+    dev.receive(19, 23, [0.4 + 0.01 * i for i in range(12)], 20 * MS)
+    assert dev.current_for(22, 22 * MS) == (0.0, UNCOVERED) and dev.tripped
+    assert dev.current_for(23, 23 * MS) == (pytest.approx(0.4), FRESH)
     assert not dev.tripped and dev.trips == 1
-    # the message 10..14 answer is lost: 18 is covered by the one from 11 ms, buffered
-    assert dev.current_for(18, 18 * MS) == (pytest.approx(0.25), BUFFERED)
-    # 22 ms: the newest horizon is 11 ms old (> 10 ms): uncovered, latched
-    assert dev.current_for(22, 22 * MS) == (0.0, UNCOVERED)
-    assert dev.trips == 2
-    dev.receive(14, 18, [0.3] * 12, 23 * MS)  # answers 14 < 22: taken, but cannot clear
-    assert dev.stale_after_trip == 1
-    assert dev.current_for(23, 23 * MS) == (0.0, UNCOVERED)
-    assert dev.counts == [1, 1, 5, 1, 0]
+    # the answer to message 20..24 is lost: 28 is covered by the one answering 19, buffered
+    assert dev.current_for(28, 28 * MS) == (pytest.approx(0.45), BUFFERED)
+    assert dev.counts == [2, 1, 3, 2, 0]
 
 
 def test_a_horizon_counts_only_from_its_receipt_on():

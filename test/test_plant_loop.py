@@ -60,9 +60,16 @@ def test_commands_are_judged_by_sequence_and_grid():
 
 def test_lockstep_integrates_a_sample_once_its_command_is_in():
     loop = _loop()
+    # the handshake: the first message (samples 0-4), nothing after it before a command
+    assert all(loop.ready(k) for k in range(5)) and not loop.ready(5)
+    loop.published = 4
+    loop.admit(loop.stamp(4), [(loop.stamp(8 + i), 0.0) for i in range(12)], 0)
+    assert all(loop.ready(k) for k in range(13)) and not loop.ready(13)  # nothing else due
+    loop = _loop()
+    loop.published = 4
+    loop.newest_answered = 0  # (as after a first command: 5-7 are due for no command)
     assert all(loop.ready(k) for k in range(8))  # nothing due before 4 + 4
     assert not loop.ready(8)
-    loop.published = 4
     loop.admit(loop.stamp(4), [(loop.stamp(8 + i), 0.0) for i in range(12)], 0)
     assert loop.ready(12) and not loop.ready(13)  # 13 needs the answer to 5..9
 
