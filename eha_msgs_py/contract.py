@@ -14,6 +14,8 @@ which are built lazily by ``qos()``.
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -94,15 +96,18 @@ class Topic:
             else DurabilityPolicy.VOLATILE,
         )
 
-    def writer_qos(self) -> Any:
-        """``qos()`` with a writer history of at least ``WRITER_DEPTH`` samples.
+    def writer_qos(self, message_rate_hz: float | None = None) -> Any:
+        """``qos()`` with a writer history of ``WRITER_HISTORY_S`` of messages at
+        ``message_rate_hz`` (at least ``WRITER_DEPTH`` messages; None: ``WRITER_DEPTH``).
 
         A reliable writer repairs a reader that fell behind only from its own history:
         with the control topics' depth of 10, a recorder that stalls 3 ms in a 3.5 k
         samples/s lockstep run loses samples.  History depth is not part of QoS matching,
         and each reader still keeps only its own depth (the controller the newest 10
         states), so the deep writer history costs the loop nothing."""
-        return self.qos(max(self.depth, WRITER_DEPTH) if self.reliable else self.depth)
+        if not self.reliable:
+            return self.qos(self.depth)
+        return self.qos(writer_depth(message_rate_hz, self.depth))
 
     @property
     def qos_text(self) -> str:
@@ -146,8 +151,18 @@ SOURCE_CODES: tuple[str, ...] = ('fresh', 'buffered', 'uncovered', 'idle', 'safe
 #: behind for a moment catches up through reliable re-sends instead of losing samples.  The
 #: control topics stay shallow: a stale state or command is worse than none.
 OBSERVATION_DEPTH = 1000
-#: Writer history of every reliable topic (``Topic.writer_qos``)
+#: Writer history of every reliable topic (``Topic.writer_qos``): at least this many
+#: messages, and at least ``WRITER_HISTORY_S`` of them (a recorder that stalls that long
+#: still gets every sample; 1000 messages were 1 s at one sample per message)
 WRITER_DEPTH = 1000
+WRITER_HISTORY_S = 5.0
+
+
+def writer_depth(message_rate_hz: float | None, depth: int = 0) -> int:
+    """The writer history [messages] for a topic published at ``message_rate_hz``."""
+    n = WRITER_DEPTH if message_rate_hz is None else math.ceil(WRITER_HISTORY_S
+                                                               * message_rate_hz)
+    return max(depth, WRITER_DEPTH, n)
 
 _SERIES = ('points[i] at header.stamp + time_from_start (= i/rate): the samples of one '
            'message, samples_per_message of them (the run\'s last message may hold fewer)')

@@ -320,7 +320,7 @@ def test_recorder_takes_the_realtime_priority_it_is_given(tmp_path: Path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize('extra, delay, seed',
-                         [((), 1, 0), (('--delay', '2', '--seed', '4'), 2, 4)],
+                         [((), None, 0), (('--delay', '2', '--seed', '4'), 2, 4)],
                          ids=['defaults', 'delay-2-seed-4'])
 def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: Path, extra,
                                                                      delay, seed):
@@ -347,7 +347,9 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     assert result['recorder_lag_s'] is None  # lockstep: simulated-time stamps
     values = load_params(config_path('eha.yaml'))
     values['eha_sim']['seed'] = seed
-    values['eha_controller']['delay_comp'] = delay
+    if delay is None:  # the file's deadline
+        delay = values['eha_sim']['command_delay']
+    values['eha_sim']['command_delay'] = values['eha_controller']['delay_comp'] = delay
     offline = simulate(values, 0.5, delay=delay).metrics
     if extra:
         assert 'eha_sim.command_delay=2' in m['params_source'], m['params_source']

@@ -84,7 +84,8 @@ def render() -> str:
         C.markdown_table(),
         '',
         f'The QoS column is what readers use.  Publishers of reliable topics keep a history of '
-        f'at least {C.WRITER_DEPTH} samples (`Topic.writer_qos`): a reliable writer repairs a '
+        f'{C.WRITER_HISTORY_S:g} s of messages, at least {C.WRITER_DEPTH} '
+        '(`Topic.writer_qos`): a reliable writer repairs a '
         'reader that fell behind (a recorder) only from its own history, and depth is not part '
         'of QoS matching, so a reader still keeps only its own depth.',
         '',

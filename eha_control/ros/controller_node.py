@@ -66,12 +66,14 @@ class ControllerNode(Node):
         self._rx_ns: int | None = None  #: steady time of the last valid message
         self._plan_ns_sum = 0
         self._plan_ns_max = 0
+        # one message per joint_state_series message: at most the sample rate (M = 1)
+        per_s = 1e9 / self.dt_ns
         self.pub_cmd = self.create_publisher(contract.VALVE_COMMAND.type,
                                              contract.VALVE_COMMAND.name,
-                                             contract.VALVE_COMMAND.writer_qos())
+                                             contract.VALVE_COMMAND.writer_qos(per_s))
         self.pub_state = self.create_publisher(contract.CONTROLLER_STATE.type,
                                                contract.CONTROLLER_STATE.name,
-                                               contract.CONTROLLER_STATE.writer_qos())
+                                               contract.CONTROLLER_STATE.writer_qos(per_s))
         self.sub_ref = self.create_subscription(
             contract.REFERENCE.type, contract.REFERENCE.name, self._on_reference,
             contract.REFERENCE.qos(), raw=True)

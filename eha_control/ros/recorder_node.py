@@ -13,8 +13,8 @@ sample by sample as they arrive (``eha_control.bag.ledger``):
   behind holds every message DDS delivered until it has written it, instead of the newest
   ``depth`` ones (a keep-last reader drops the oldest unwritten messages when a burst
   arrives after a stall: that, and the writers' history, is where issue 12's bags lost
-  their samples).  What DDS could not deliver at all (the writer's history, ``WRITER_DEPTH``
-  messages of M samples, overwritten before this reader got them) is reported by DDS
+  their samples).  What DDS could not deliver at all (the writer's history,
+  ``WRITER_HISTORY_S`` of messages, overwritten before this reader got them) is reported by DDS
   (``message_lost``) and counted too;
 * **loss** shows as a gap in a topic's sample stamps (a reliable reader gets each writer's
   messages in order, so a hole is never filled later): an ERROR line at once (then at most
@@ -22,7 +22,7 @@ sample by sample as they arrive (``eha_control.bag.ledger``):
   records), and the counts in the bag's ``custom_data`` (``eha.recorder_summary``);
 * **lag** (realtime): receive time minus the stamp of the message's newest sample.  Above
   ``lag_warn_s`` a warning (at most once a second); above half of what the writers' history
-  covers (``WRITER_DEPTH`` x M sample periods) an ERROR: samples are about to be lost.  A
+  covers (``WRITER_HISTORY_S``, at least ``WRITER_DEPTH`` messages) an ERROR: samples are about to be lost.  A
   lagging recorder also loses the tail of a node that crashes (its writer takes the samples it
   has not delivered with it), so the lag is reported (p50/p99/max) as well as the loss;
 * **scheduling**: SCHED_FIFO nodes that keep the machine busy starve a normal process
@@ -178,8 +178,10 @@ class RecorderNode(Node):
         self.expect_samples = int(p['expect_samples'])
         self.stop_after_s = float(p['stop_after_s'])
         self._lag_warn_ns = int(p['lag_warn_s'] * 1e9)
-        #: what the writers' history covers: WRITER_DEPTH messages of M samples
-        self.cover_ns = C.WRITER_DEPTH * self.batch * self.dt_ns
+        #: what the writers' history covers: WRITER_HISTORY_S, at least WRITER_DEPTH messages
+        #: of M samples
+        self.cover_ns = max(round(C.WRITER_HISTORY_S * 1e9), C.WRITER_DEPTH * self.batch
+                            * self.dt_ns)
         custom = {'eha.recorder': f"chunk_bytes={p['chunk_bytes']} flush_period_s="
                   f"{p['flush_period_s']} queue_depth={p['queue_depth']} (0: keep all)",
                   'eha.node_namespace': self.get_namespace(),

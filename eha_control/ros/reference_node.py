@@ -130,15 +130,22 @@ class ReferenceNode(Node):
         if self.sub_first is not None:  # not from its own callback (EventsExecutor)
             sub, self.sub_first = self.sub_first, None
             self.destroy_subscription(sub)
-        j = (self.get_clock().now().nanoseconds - (self.epoch_ns or 0)) // self.dt_ns
+        j = self._first_or((self.get_clock().now().nanoseconds - (self.epoch_ns or 0))
+                           // self.dt_ns)
         if j > self.last_j:  # the timer sets the cadence
             self.publish_from(j)
 
     def _on_clock(self, msg: Any) -> None:
         self._set_clock(msg)
-        j = contract.time_to_ns(msg.clock) // self.dt_ns
+        j = self._first_or(contract.time_to_ns(msg.clock) // self.dt_ns)
         if self.last_j < 0 or j == self.last_j or j >= self.last_j + self.stride:
             self.publish_from(j)
+
+    def _first_or(self, j: int) -> int:
+        """The first preview starts at sample 0 (the controller reports x1d for every sample
+        it observed, the first message's included; the clock is already at that message's
+        newest sample), unless the clock is past half the preview."""
+        return 0 if self.last_j < 0 and j < self.preview // 2 else j
 
     def publish_from(self, j: int) -> None:
         """Publish the preview whose first point is sample ``j``."""

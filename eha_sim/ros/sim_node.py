@@ -172,12 +172,13 @@ class PlantNode(Node):
 
     def _make_endpoints(self) -> None:
         pub = self.create_publisher
+        per_s = 1e9 / (self.timing.batch * self.dt_ns)  # messages per second
         self.pub_series = pub(contract.JOINT_STATE_SERIES.type, contract.JOINT_STATE_SERIES.name,
-                              contract.JOINT_STATE_SERIES.writer_qos())
+                              contract.JOINT_STATE_SERIES.writer_qos(per_s))
         self.pub_truth = pub(contract.GROUND_TRUTH.type, contract.GROUND_TRUTH.name,
-                             contract.GROUND_TRUTH.writer_qos())
+                             contract.GROUND_TRUTH.writer_qos(per_s))
         self.pub_applied = pub(contract.APPLIED_CURRENT.type, contract.APPLIED_CURRENT.name,
-                               contract.APPLIED_CURRENT.writer_qos())
+                               contract.APPLIED_CURRENT.writer_qos(per_s))
         self.pub_joint_states = pub(contract.JOINT_STATES.type, contract.JOINT_STATES.name,
                                     contract.JOINT_STATES.qos())
         self.pub_diag = pub(contract.DIAGNOSTICS.type, contract.DIAGNOSTICS.name,
