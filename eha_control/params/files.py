@@ -203,8 +203,8 @@ def _foreign(key: str, name: str, source: str) -> str:
                f' (its nodes: {", ".join(PACKAGE_NODES)})'))
 
 
-def load_params(path: str | Path | None, *,
-                foreign: list[str] | None = None) -> dict[str, dict[str, Any]]:
+def load_params(path: str | Path | None, *, foreign: list[str] | None = None,
+                node_local: bool = False) -> dict[str, dict[str, Any]]:
     """Load a ROS 2 params YAML into ``{node: {name: value}}`` over the defaults, validated.
 
     No file (``None``): the defaults, which are the shipped design (``config/eha.yaml``).
@@ -226,8 +226,9 @@ def load_params(path: str | Path | None, *,
     may configure other packages' nodes too) those messages are appended to it instead.
 
     A node's own parameters (``eha_control.params.node_local``: ``command_timeout``,
-    ``realtime_priority``, ...) are checked the same way but not returned: the nodes read
-    them from the file.
+    ``realtime_priority``, ...) are checked the same way but not returned (the nodes read
+    them from the file), unless ``node_local`` is true: then those its own section sets are
+    in its dict too (the device emulator reads the plant's safety limits this way).
     """
     out = defaults()
     if path is None:
@@ -281,7 +282,9 @@ def load_params(path: str | Path | None, *,
                 if node in out:
                     out[node][name] = v
             else:
-                check(node, name, value, source, node_local=True)
+                v = check(node, name, value, source, node_local=True)
+                if node_local and node in out:
+                    out[node][name] = v
     return out
 
 

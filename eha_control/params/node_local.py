@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 
-__all__ = ['CONTROLLER_EXTRAS', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL', 'PLANT_EXTRAS',
+__all__ = ['CONTROLLER_EXTRAS', 'DEVICE_SAFETY', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL', 'PLANT_EXTRAS',
            'REALTIME_PRIORITY', 'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS']
 
 
@@ -73,6 +73,11 @@ SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
 
 #: the safety layer's parameters (every plant node: sim and drivers; eha_sim.safety)
 SAFETY_EXTRAS = tuple(Extra(n, d, desc, lo, hi) for n, d, desc, lo, hi in SAFETY_PARAMS)
+#: those a device applies itself (its watchdog and per-sample limits): the UDP device
+#: emulator takes them from the same section, and ``eha run --plant emulator`` passes it
+#: the values it gives the driver node
+DEVICE_SAFETY = ('command_timeout', 'safe_current', 'position_min', 'position_max',
+                 'velocity_limit')
 #: every plant node (``eha_sim.ros.sim_node.PlantNode``: the sim and the drivers)
 PLANT_EXTRAS = SIM_RUN_EXTRAS + SAFETY_EXTRAS + (REALTIME_PRIORITY,)
 
