@@ -154,9 +154,11 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         # allow it stalls of up to 50 ms before its silence counts as a device fault
         sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
         emu = ['--port', str(device_port)]
+        from eha_control.params.node_local import DEVICE_SAFETY
+
         for name, value in sorted(overrides.get('eha_sim', {}).items()):
-            if name not in P.SCHEMA['eha_sim']:
-                continue  # node-local (safety, scheduling): the driver node's, not the device's
+            if name not in P.SCHEMA['eha_sim'] and name not in DEVICE_SAFETY:
+                continue  # node-local (run length, scheduling): the driver node's only
             text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
             emu += ['--set', f'eha_sim.{name}={text}']
         specs.insert(0, ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.device.emulator', emu,
