@@ -200,6 +200,17 @@ class PlantNode(Node):
         """The driver, for the start-up log line."""
         return type(self.driver).__name__
 
+    def start_sample_clock(self) -> int:
+        """Realtime start: the monotonic time of sample 0 [ns], one period from the return
+        (the tick timer is created then).  A hardware driver node adopts the device's clock
+        here (``eha_sim.ros.driver_node``)."""
+        return time.monotonic_ns() + self.dt_ns
+
+    def sample_clock(self) -> int:
+        """Realtime: the monotonic time of sample 0 now [ns] (a driver node follows the
+        device's clock; the sim's is fixed at the start)."""
+        return self.epoch_mono
+
     def sample_time(self, k: int) -> int | None:
         """The device's time of sample ``k`` (monotonic ns); None in lockstep."""
         return None if self.lockstep else self.epoch_mono + k * self.dt_ns
@@ -231,17 +242,27 @@ class PlantNode(Node):
             self._publish_diagnostics()
 
     def _read(self, until: int) -> list[Reading]:
-        """The device's samples up to ``until`` ([] on a fault: safe state, counted)."""
+        """The device's samples up to ``until`` ([] when it cannot be read: safe state,
+        counted).  A sample the device reports a fault with is a fault too, but it is
+        published (the device measured it and applied its safe 0 A over it); a non-finite
+        one is not."""
         try:
             readings = self.driver.read(until)
-            for r in readings:
-                if r.faults:
-                    raise DriverError('device reports ' + ', '.join(r.faults))
-                if not (math.isfinite(r.x1) and math.isfinite(r.x2) and math.isfinite(r.x3)):
-                    raise DriverError(f'non-finite reading {(r.x1, r.x2, r.x3)}')
         except DriverError as exc:
             self._fault('read', exc)
             return []
+        faulty = next((r for r in readings if r.faults), None)
+        if faulty is not None:
+            self._fault('read', DriverError('device reports ' + ', '.join(faulty.faults)))
+        bad = [r for r in readings
+               if not (math.isfinite(r.x1) and math.isfinite(r.x2) and math.isfinite(r.x3))]
+        if bad:
+            r = bad[0]
+            self._fault('read', DriverError(f'non-finite reading {(r.x1, r.x2, r.x3)}'))
+            readings = [r for r in readings
+                        if math.isfinite(r.x1) and math.isfinite(r.x2) and math.isfinite(r.x3)]
+        if faulty is not None or bad:
+            return readings
         if self.safety.fault_text is not None and self.safety.clear_fault(time.monotonic_ns()):
             self.driver.enable()
             self.get_logger().info('driver healthy again: commands are applied again')
@@ -295,6 +316,12 @@ class PlantNode(Node):
             self._ready_since = now
         if not self.lockstep and now - self._ready_since < _SETTLE_S:
             return
+        if not self.lockstep:
+            try:
+                epoch_mono = self.start_sample_clock()
+            except DriverError as exc:
+                self._fault('start', exc)
+                return
         self._wait_timer.cancel()  # (destroying a timer inside its own callback upsets
         # the EventsExecutor's timer bookkeeping in rclpy 7.1.6)
         self.started = True
@@ -306,8 +333,9 @@ class PlantNode(Node):
             # sample 0 is one period from now; the timer's grid is its creation time + n M dt,
             # so it fires at the time of each message's newest sample
             period = self.timing.batch * self.dt_ns
-            self.loop.epoch_ns = self.get_clock().now().nanoseconds + self.dt_ns
-            self.epoch_mono = time.monotonic_ns() + self.dt_ns
+            self.epoch_mono = epoch_mono
+            self.loop.epoch_ns = (self.get_clock().now().nanoseconds
+                                  + epoch_mono - time.monotonic_ns())
             self._tick_timer = self.create_timer(period * 1e-9, self._on_tick)
 
     def _republish_first(self) -> None:
@@ -323,6 +351,7 @@ class PlantNode(Node):
         if self.finished or self.loop.done:
             return
         now = time.monotonic_ns()
+        self.epoch_mono = self.sample_clock()
         due = self.loop.due(now - self.epoch_mono, self.dt_ns // 2)
         late = now - (self.epoch_mono + due * self.dt_ns)
         self.max_lateness_ns = max(self.max_lateness_ns, late)
@@ -357,8 +386,9 @@ class PlantNode(Node):
         then ``/clock`` (lockstep), ``applied_current``, ``sim/ground_truth`` and, every so
         many messages, ``joint_states``."""
         loop, dt = self.loop, self.dt_ns
-        stamp = loop.stamp(rows[0].k)
-        offsets = [i * dt for i in range(len(rows))]
+        k0 = rows[0].k
+        stamp = loop.stamp(k0)
+        offsets = [(r.k - k0) * dt for r in rows]  # (a device may have lost a sample)
         area = self.area
         values = []
         for r in rows:
