@@ -202,7 +202,7 @@ def test_eha_run_plant_emulator_tracks(tmp_path, domain):
     assert m['samples_published'] == m['samples_planned'] == round(duration * 1000) + 1, m
     counted = sum(m[f'samples_{s}'] for s in ('fresh', 'buffered', 'uncovered', 'idle', 'safe'))
     assert counted == m['samples_published'], m
-    assert m['samples_safe'] == 0 and m['samples_fresh'] > 0
+    assert m['samples_fresh'] > 0
     summary = json.loads((tmp_path / 'logs' / 'sim_summary.json').read_text())
     assert summary['device_skipped_samples'] == 0 and summary['device_bad_frames'] == 0
     # the node keeps the device's 1 kHz grid
@@ -211,7 +211,9 @@ def test_eha_run_plant_emulator_tracks(tmp_path, domain):
     if not ok:
         warnings.warn(RealtimeNotJudged(why), stacklevel=1)
         return
-    # issue 12's target for the emulator path: RMS e1 <= 20 um on this machine class
+    # no driver fault (an emulator stalled past sensor_timeout) when the machine leaves the
+    # loop its CPU; issue 12's target for the emulator path: RMS e1 <= 20 um
+    assert m['samples_safe'] == 0, m
     assert m['rms_e1_m'] is not None and m['rms_e1_m'] <= 20e-6, m
 
 
@@ -388,7 +390,7 @@ def test_eha_run_emulator_is_realtime_only(capsys):
 
 
 def test_process_specs_for_the_emulator(tmp_path):
-    from eha_control.cli.bringup import process_specs
+    from eha_control.cli.bringup import EMULATOR_PRIORITY, process_specs
 
     specs = process_specs({'eha_sim': {'seed': 3, 'noise': False, 'command_timeout': 0.008,
                                        'fault_holdoff': 0.3}}, lockstep=False,
@@ -399,9 +401,10 @@ def test_process_specs_for_the_emulator(tmp_path):
     emu = specs[0].command(tmp_path / 'p.yaml')
     # the device gets the schema's values and its own watchdog timeout, not the node's
     # fault hold-off
-    assert '--ros-args' not in emu and emu[-8:] == [
-        '--port', '47123', '--set', 'eha_sim.command_timeout=0.008', '--set',
-        'eha_sim.noise=false', '--set', 'eha_sim.seed=3']
+    assert '--ros-args' not in emu and emu[-10:] == [
+        '--port', '47123', '--realtime-priority', str(EMULATOR_PRIORITY),
+        '--set', 'eha_sim.command_timeout=0.008', '--set', 'eha_sim.noise=false',
+        '--set', 'eha_sim.seed=3']
     drv = specs[1].command(tmp_path / 'p.yaml')
     assert ('eha_driver_node' in drv[0] or 'eha_sim.ros.driver_node' in drv) and \
         '__node:=eha_sim' in drv

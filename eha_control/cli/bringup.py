@@ -21,10 +21,17 @@ from typing import Any
 
 from eha_control import params as P
 
-__all__ = ['COMPOSED_PROCESS', 'PLANT_PROCESSES', 'RUN_OWNED', 'ProcessSpec', 'bound_udp_ports',
-           'choose_domain_id', 'cpu_now', 'cpu_seconds', 'die_with_parent', 'free_udp_port',
-           'log_tail', 'process_specs', 'ros_arg', 'stop_processes']
+__all__ = ['COMPOSED_PROCESS', 'EMULATOR_PRIORITY', 'PLANT_PROCESSES', 'RUN_OWNED',
+           'ProcessSpec', 'bound_udp_ports', 'choose_domain_id', 'cpu_now', 'cpu_seconds',
+           'die_with_parent', 'free_udp_port', 'log_tail', 'process_specs', 'ros_arg',
+           'stop_processes']
 
+
+#: ``--plant emulator``: the device emulator's SCHED_FIFO priority (0: normal scheduling).
+#: Measured 2026-12-17 on this VM beside other engineers' work (load 2-3), 5 s at 5 samples
+#: per message: normal scheduling 35-63 watchdog trips, the emulator woken up to 20 ms
+#: late; FIFO 14-16 trips, at most 4 ms late.  Refused inside robot-class's cgroup.
+EMULATOR_PRIORITY = 20
 
 #: the plant side: when it dies the run cannot go on (its end is still waited for)
 PLANT_PROCESSES = frozenset({'eha_sim', 'eha_emulator', 'eha_composed'})
@@ -153,7 +160,10 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         # the emulator is a Python process on a shared machine, not real-time firmware:
         # allow it stalls of up to 50 ms before its silence counts as a device fault
         sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
-        emu = ['--port', str(device_port)]
+        # the emulator stands for firmware on a device of its own, which this host's load
+        # does not stall: SCHED_FIFO where permitted (its log says; it takes ~10 % of a
+        # core and sleeps between messages, so it starves nobody)
+        emu = ['--port', str(device_port), '--realtime-priority', str(EMULATOR_PRIORITY)]
         from eha_control.params.node_local import DEVICE_SAFETY
 
         for name, value in sorted(overrides.get('eha_sim', {}).items()):

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import signal
 import socket
@@ -301,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--wake-every', type=int, default=0, metavar='N',
                     help='wake at every N-th sample (0: once per message, '
                     'samples_per_message; 1: every sample, as firmware would)')
+    ap.add_argument('--realtime-priority', type=int, default=0, metavar='P',
+                    help='run under SCHED_FIFO at this priority (1-98), as firmware would '
+                    'not be preempted by the host\'s load; 0: normal scheduling')
     ap.add_argument('--stats', metavar='FILE', help='write counters as JSON here at exit')
     return ap
 
@@ -322,6 +326,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f'eha_emulator: cannot listen on {opts.host}:{opts.port}: {exc}',
               file=sys.stderr)
         return 2
+    rt = ''
+    if opts.realtime_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opts.realtime_priority))
+            rt = f', SCHED_FIFO {opts.realtime_priority}'
+        except (OSError, AttributeError) as exc:
+            rt = f', SCHED_FIFO {opts.realtime_priority} refused ({exc}): normal scheduling'
     stop: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _f: stop.append(signum))
@@ -331,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
           f'horizons: delay {emu.device.delay}, {emu.device.batch} samples per message, '
           f'watchdog {s.command_timeout_s * 1e3:g} ms -> {s.safe_current:g} A; limits '
           f'|u| <= {s.i_max:g} A, x1 in [{s.position_min:g}, {s.position_max:g}] m, '
-          f'|x2| <= {s.velocity_limit:g} m/s', file=sys.stderr, flush=True)
+          f'|x2| <= {s.velocity_limit:g} m/s{rt}', file=sys.stderr, flush=True)
     try:
         emu.run(opts.duration, opts.fault_after, opts.corrupt_every, opts.mute_after, stop,
                 wake_every=opts.wake_every or None)
