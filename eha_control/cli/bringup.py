@@ -48,16 +48,34 @@ class ProcessSpec:
     subscribes_ground_truth: bool = False  #: the sim waits for it before sample 0
     ros: bool = True  #: False: not a ROS node (the emulator): ``--params FILE`` + ros_args
 
-    def command(self, params_file: Path) -> list[str]:
-        """The console script installed with this interpreter (else the one on PATH), else
-        ``python -m``: the way ``ros2 run`` would start it."""
+    def head(self) -> list[str]:
+        """The executable: the console script installed with this interpreter (else the one
+        on PATH), else ``python -m``: the way ``ros2 run`` would start it."""
         here = Path(sys.executable).parent / self.executable
         exe = str(here) if here.is_file() and os.access(here, os.X_OK) else shutil.which(
             self.executable)
-        head = [exe] if exe else [sys.executable, '-m', self.module]
+        return [exe] if exe else [sys.executable, '-m', self.module]
+
+    def arguments(self, params_file: Path) -> list[str]:
+        """The command line after the executable (what its ``sys.argv[1:]`` holds)."""
         if not self.ros:
-            return [*head, '--params', str(params_file), *self.ros_args]
-        return [*head, '--ros-args', '--params-file', str(params_file), *self.ros_args]
+            return ['--params', str(params_file), *self.ros_args]
+        return ['--ros-args', '--params-file', str(params_file), *self.ros_args]
+
+    def command(self, params_file: Path) -> list[str]:
+        """The whole command line: ``head() + arguments()``."""
+        return [*self.head(), *self.arguments(params_file)]
+
+    def argv0(self) -> str:
+        """``sys.argv[0]`` of the started process: the console script, or with
+        ``python -m`` the module's file."""
+        head = self.head()
+        if len(head) == 1:
+            return head[0]
+        import importlib.util
+
+        spec = importlib.util.find_spec(self.module)
+        return str(spec.origin) if spec is not None and spec.origin else self.module
 
 
 #: node-local parameters that ``eha run`` sets on its own: ``--set`` refuses them

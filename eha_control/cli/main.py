@@ -9,6 +9,7 @@ Exit codes: 0 success, 1 the command ran and found a failure (unstable, node die
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 __all__ = ['COMMANDS', 'main']
@@ -24,6 +25,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'robust': ('eha_control.cli.robust', 'vectorised Monte-Carlo over plant parameters'),
     'bench': ('eha_control.cli.bench', 'measure the loop against its limits'),
 }
+
+
+#: environment a subcommand needs before its imports: ``eha run`` forks its nodes from its own
+#: warm interpreter, which must have no thread then (an OpenBLAS pool is started when numpy
+#: is imported; eha_control.cli.launcher)
+ENV: dict[str, dict[str, str]] = {'run': {'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1'}}
 
 
 def _usage() -> str:
@@ -42,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     if entry is None:
         print(f'eha: unknown command {name!r}\n\n{_usage()}', file=sys.stderr)
         return 2
+    for key, value in ENV.get(name, {}).items():
+        os.environ.setdefault(key, value)
     module = importlib.import_module(entry[0])
     return int(module.main(rest) or 0)
 

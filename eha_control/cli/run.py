@@ -33,8 +33,8 @@ from typing import Any
 from eha_control import params
 from eha_control.analysis.loop import LoopTiming
 from eha_control.cli.bringup import (PLANT_PROCESSES, RUN_OWNED, choose_domain_id, cpu_now,
-                                     die_with_parent, free_udp_port, log_tail,
-                                     process_specs, stop_processes)
+                                     free_udp_port, log_tail, process_specs, stop_processes)
+from eha_control.cli.launcher import EXEC_ENV, ForkedProcess, Launcher
 from eha_control.params.node_local import REALTIME_PRIORITY
 from eha_control.ros.monitor import Monitor
 
@@ -79,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
                     'temporary directory, removed after a clean run)')
     ap.add_argument('--verbose', '-v', action='store_true',
                     help="show the nodes' log output on stderr as it comes")
+    ap.add_argument('--exec', action='store_true',
+                    help='start every node with exec, as ros2 run would (default: fork them '
+                    'from this warm interpreter, which has imported rclpy and the node '
+                    f'modules once; {EXEC_ENV}=1 does the same as this option)')
     from eha_control.cli import recording
 
     recording.add_arguments(ap)
@@ -182,27 +186,33 @@ def _sets(opts: argparse.Namespace) -> list[str]:
 
 
 # ------------------------------------------------------------------------------- launch
-def launch(plan: RunPlan, monitor: Monitor) -> tuple[dict[str, subprocess.Popen[bytes]],
-                                                     dict[str, Any]]:
+Proc = subprocess.Popen[bytes] | ForkedProcess  #: a node process (launcher.ForkedProcess)
+
+
+def launch(plan: RunPlan, launcher: Launcher) -> tuple[dict[str, Proc], dict[str, Any]]:
     """Start the processes (the emulator first, the plant, the controller, the reference,
-    the recorder); their log files."""
+    the recorder); their log files.  Before this process has a DDS participant or a thread
+    of its own: the launcher forks them from here (``eha_control.cli.launcher``)."""
     opts = plan.opts
     specs = process_specs(plan.overrides, lockstep=plan.lockstep, duration=opts.duration,
-                          summary_file=plan.summary_file, monitors=monitor.watchers,
+                          summary_file=plan.summary_file,
+                          monitors=Monitor.subscriptions(series=plan.bag is None),
                           record=plan.bag, params_file=plan.params_file, plant=opts.plant,
                           device_port=free_udp_port(), one_process=opts.one_process,
                           realtime_priority=0 if plan.lockstep else opts.realtime_priority,
                           expect_samples=plan.planned)
-    procs: dict[str, subprocess.Popen[bytes]] = {}
+    launcher.warm_up(s.module for s in specs)
+    gc.collect()
+    gc.freeze()  # (the children inherit it: their own collections skip the warm imports)
+    procs: dict[str, Proc] = {}
     logs: dict[str, Any] = {}
     for s in specs:
         out: Any = None
         if not opts.verbose:
             out = logs[s.name] = (plan.log_dir / f'{s.name}.log').open('wb')
-        procs[s.name] = subprocess.Popen(
-            s.command(plan.params_file), stdout=out,
-            stderr=subprocess.STDOUT if out is not None else None, start_new_session=True,
-            preexec_fn=die_with_parent)
+        procs[s.name] = launcher.start(s, out)
+    if launcher.fallback:
+        print(f'eha run: the nodes start by exec ({launcher.fallback})', file=sys.stderr)
     return procs, logs
 
 
@@ -219,7 +229,7 @@ class Supervision:
     t_end: float | None = None  #: monotonic time the sim's summary appeared
 
 
-def supervise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor: Monitor,
+def supervise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor,
               t_start: float) -> Supervision:
     """Watch the run until the sim's summary appears, a plant process dies, or it stalls."""
     opts, err, sup = plan.opts, sys.stderr, Supervision()
@@ -300,14 +310,16 @@ def _summary(path: Path) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- summarise
-def summarise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor: Monitor,
-              sup: Supervision, t_start: float) -> dict[str, Any]:
+def summarise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor | None,
+              sup: Supervision, t_start: float, launcher: Launcher | None = None
+              ) -> dict[str, Any]:
     """The metrics and the run's figures (after the nodes stopped)."""
     summary = _summary(plan.summary_file)
     values, opts = plan.values, plan.opts
     result: dict[str, Any] = {}
     if plan.bag is None:
-        result.update(_monitor_metrics(monitor, values, opts.duration, plan.rate))
+        result.update(_monitor_metrics(monitor, values, opts.duration, plan.rate) if monitor
+                      else {'samples': 0, 'stable': False})
     else:
         from eha_control.cli import recording
 
@@ -335,9 +347,14 @@ def summarise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor:
     result.update(_cpu(plan, sup, summary))
     result['exit_codes'] = {n: p.returncode for n, p in procs.items()}
     result['died'] = sorted(sup.died)
-    result['monitor_errors'] = monitor.errors
-    if monitor.first_error:
+    result['monitor_errors'] = monitor.errors if monitor is not None else 0
+    if monitor is not None and monitor.first_error:
         result['monitor_first_error'] = monitor.first_error
+    if launcher is not None:
+        result['launcher'] = launcher.mode
+        result['launcher_warm_up_s'] = launcher.warm_s
+        if launcher.fallback:
+            result['launcher_fallback'] = launcher.fallback
     return result
 
 
@@ -429,14 +446,18 @@ def main(argv: list[str] | None = None) -> int:
         raise KeyboardInterrupt  # SIGTERM/SIGHUP: stop the nodes as for Ctrl-C
 
     old_handlers = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    monitor = Monitor(plan.domain, plan.rate, series=plan.bag is None)
-    gc.collect()
-    gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
-    procs: dict[str, subprocess.Popen[bytes]] = {}
+    launcher = Launcher(plan.params_file, fork=not opts.exec)
+    monitor: Monitor | None = None
+    procs: dict[str, Proc] = {}
     logs: dict[str, Any] = {}
     sup = Supervision(status='interrupted')
     try:
-        procs, logs = launch(plan, monitor)
+        procs, logs = launch(plan, launcher)
+        # the monitor after the launch: its DDS participant starts threads, and the node
+        # processes are forked from this one (it starts while they build their nodes)
+        monitor = Monitor(plan.domain, plan.rate, series=plan.bag is None)
+        gc.collect()
+        gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
         sup = supervise(plan, procs, monitor, t_start)
     except KeyboardInterrupt:
         sup.t_end = time.monotonic()
@@ -447,9 +468,10 @@ def main(argv: list[str] | None = None) -> int:
         for sig, handler in old_handlers.items():
             signal.signal(sig, handler)
     try:
-        result = summarise(plan, procs, monitor, sup, t_start)
+        result = summarise(plan, procs, monitor, sup, t_start, launcher)
     finally:
-        monitor.close()
+        if monitor is not None:
+            monitor.close()
     failed = {n: c for n, c in result['exit_codes'].items() if c != 0}
     for n in failed:
         print(f'eha run: {n} exited with code {failed[n]}; its log ends with:\n'

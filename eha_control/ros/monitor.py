@@ -72,10 +72,16 @@ class Monitor:
         self.thread = threading.Thread(target=self._spin, name='eha-run-monitor', daemon=True)
         self.thread.start()
 
+    @staticmethod
+    def subscriptions(*, series: bool) -> int:
+        """The ``sim/ground_truth`` and ``controller_state`` subscriptions a monitor makes
+        (before it exists: ``eha run`` starts the nodes first)."""
+        return 1 if series else 0
+
     @property
     def watchers(self) -> int:
         """The ``sim/ground_truth`` and ``controller_state`` subscriptions it makes."""
-        return 1 if self.series else 0
+        return self.subscriptions(series=self.series)
 
     def _arm(self) -> None:
         if self._truth_sub is not None:
