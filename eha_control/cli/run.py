@@ -226,6 +226,7 @@ class Supervision:
     cpu_end: dict[str, float | None] = field(default_factory=dict)
     cpu_first: dict[str, float | None] = field(default_factory=dict)
     t_first: float | None = None  #: monotonic time the first sample was seen published
+    caught_up: bool = False  #: the monitor holds every published sample (complete runs)
     t_end: float | None = None  #: monotonic time the sim's summary appeared
 
 
@@ -242,7 +243,7 @@ def supervise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor,
             now = time.monotonic()
             if plan.summary_file.exists():
                 sup.cpu_end, sup.t_end = cpu_now(procs), now  # the loop's end: CPU stops here
-                _wait_for_monitor(plan, monitor)
+                sup.caught_up = _wait_for_monitor(plan, monitor)
                 sup.status = 'complete'
                 break
             for n, p in procs.items():
@@ -291,7 +292,7 @@ def supervise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor,
     return sup
 
 
-def _wait_for_monitor(plan: RunPlan, monitor: Monitor) -> None:
+def _wait_for_monitor(plan: RunPlan, monitor: Monitor) -> bool:
     published = _summary(plan.summary_file).get('samples_published', plan.planned)
     end = time.monotonic() + 2.0
     while time.monotonic() < end and not monitor.caught_up(published):
@@ -299,6 +300,8 @@ def _wait_for_monitor(plan: RunPlan, monitor: Monitor) -> None:
     if not monitor.caught_up(published):
         print(f'eha run: the monitor joined {len(monitor.rows)} of {published} published '
               'samples: metrics cover those only', file=sys.stderr)
+        return False
+    return True
 
 
 def _summary(path: Path) -> dict[str, Any]:
@@ -462,7 +465,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sup.t_end = time.monotonic()
     finally:
-        stop_processes(procs, finished=sup.status == 'complete')
+        # a complete run that the monitor holds whole: its readers go first (the monitor
+        # here, the recorder once it drained), so the plant's wait for their acknowledgement
+        # of its last samples ends with them, not at its writers' next heartbeat
+        drained = sup.status == 'complete' and sup.caught_up and monitor is not None
+        if drained:
+            monitor.close()
+        stop_processes(procs, finished=sup.status == 'complete', readers_done=drained)
         for f in logs.values():
             f.close()
         for sig, handler in old_handlers.items():

@@ -193,9 +193,11 @@ class Monitor:
         return math.sqrt(sum(v * v for v in e) / len(e)) if e else None
 
     def close(self) -> None:
-        """Stop the thread and the node."""
+        """Stop the thread and the node (idempotent; what it collected stays readable)."""
         import rclpy
 
+        if self._stop:
+            return  # (closed already: the data stay)
         self._stop = True
         self.thread.join(5.0)
         self.executor.shutdown()

@@ -68,6 +68,7 @@ SECTION = 'eha_sim'
 EXTRAS = PLANT_EXTRAS
 _HANDSHAKE_PERIOD_S = 0.1
 _SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
+_ACK_WAIT_S = 2.0  #: at exit: longest wait for the readers' acknowledgement of the samples
 
 
 class PlantNode(Node):
@@ -538,14 +539,17 @@ class PlantNode(Node):
     def close(self) -> None:
         """At exit: the summary (if the run started), every reader's acknowledgement of the
         samples published (a reliable writer that goes takes the samples it still holds for
-        a reader that lags with it: at most 2 s each), the device safe and closed."""
+        a reader that lags with it: at most 2 s for all of them; a reader acknowledges at the
+        writer's next heartbeat, or by going away), the device safe and closed."""
         if self.started and not self._summary_written:
             self._write_summary()
         from rclpy.duration import Duration
 
+        end = time.monotonic() + _ACK_WAIT_S
         try:
             for pub in (self.pub_series, self.pub_applied, self.pub_truth):
-                pub.wait_for_all_acked(Duration(seconds=2.0))
+                left = max(0.0, end - time.monotonic())
+                pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
         except (KeyboardInterrupt, RuntimeError) as exc:  # a second stop signal: go now
             self.get_logger().warning(f'not waiting for the readers any longer: {exc!r}')
         try:
