@@ -84,6 +84,9 @@ RUN_OWNED = {
     'eha_sim.summary_file': 'it reads the sim summary from its log directory',
     'eha_sim.wait_for_subscribers': 'it counts its monitor and the recorder',
     'eha_controller.wait_for_subscribers': 'it counts its monitor and the recorder',
+    'eha_sim.wait_for_readers': 'it counts the recorder (start-up handshake)',
+    'eha_controller.wait_for_readers': 'it counts the recorder (start-up handshake)',
+    'eha_reference.wait_for_readers': 'it counts the recorder (start-up handshake)',
     'eha_sim.use_sim_time': 'use --mode',
     'eha_controller.use_sim_time': 'use --mode',
     'eha_reference.use_sim_time': 'use --mode',
@@ -134,6 +137,9 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     watchers = monitors + sum(s.subscribes_ground_truth for s in specs)
     for s in specs:
         s.ros_args += ros_arg(s.name, 'use_sim_time', lockstep)
+        # the start-up handshake: each writer of the loop waits for its readers, the
+        # recorder's included (eha_control.params.node_local.WAIT_FOR_READERS)
+        s.ros_args += ros_arg(s.name, 'wait_for_readers', int(record is not None))
         if realtime_priority and s.name in ('eha_sim', 'eha_controller'):
             s.ros_args += ros_arg(s.name, 'realtime_priority', realtime_priority)
         for name, value in sorted(overrides.get(s.name, {}).items()):
@@ -147,8 +153,10 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
                  for n in sorted(overrides) for k, v in sorted(overrides[n].items())]
         specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
                                  recording.RECORDER_MODULE,
-                                 recording.recorder_args(record, params_file, texts,
-                                                         expect_samples),
+                                 [*recording.recorder_args(record, params_file, texts,
+                                                           expect_samples),
+                                  *ros_arg(recording.RECORDER_NODE, 'defer_ground_truth',
+                                           False)],
                                  subscribes_ground_truth=True))
         watchers += 1
     # --- end eha_recorder

@@ -458,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
         procs, logs = launch(plan, launcher)
         # the monitor after the launch: its DDS participant starts threads, and the node
         # processes are forked from this one (it starts while they build their nodes)
-        monitor = Monitor(plan.domain, plan.rate, series=plan.bag is None)
+        monitor = Monitor(plan.domain, plan.rate, series=plan.bag is None, handshake=True)
         gc.collect()
         gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
         sup = supervise(plan, procs, monitor, t_start)

@@ -15,7 +15,8 @@ from typing import Any
 
 
 __all__ = ['CONTROLLER_EXTRAS', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL', 'PLANT_EXTRAS',
-           'REALTIME_PRIORITY', 'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS']
+           'REALTIME_PRIORITY', 'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS',
+           'WAIT_FOR_READERS']
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,18 @@ REALTIME_PRIORITY = Extra(
     '0: normal scheduling.  Needs CAP_SYS_NICE or an rtprio limit; if refused the node warns '
     'and runs on.  Ignored in lockstep', 0, 98)
 
+#: node-local on the loop's nodes (plant, controller, reference): eha run's start-up handshake
+WAIT_FOR_READERS = Extra(
+    'wait_for_readers', -1, 'start-up handshake (eha run sets it): the recorders (readers of '
+    'every topic) that each topic of this node must have matched, writer side, with the '
+    "loop's own readers, before the node's first message: the plant waits for the "
+    "controller's and (realtime) the reference's joint_state_series readers, the "
+    "controller for the plant's valve_command reader, the reference for the controller's "
+    'reference reader; the controller and the reference subscribe to their input only then, '
+    'so the plant starts once the whole loop and its observers can hear it, with no settling '
+    "time.  -1: off (the plant waits for one joint_state_series reader and the controller's "
+    'valve_command writer, then 0.3 s)', -1, 100)
+
 #: the run's length and reporting (set by ``eha run`` itself)
 SIM_RUN_EXTRAS = (
     Extra('duration', 0.0, 'run length [s]; the sim stops after round(duration*rate)+1 samples '
@@ -48,6 +61,7 @@ SIM_RUN_EXTRAS = (
     Extra('joint_states_rate', 50.0, 'publish the newest sample on joint_states (for RViz, '
           'robot_state_publisher, PlotJuggler) at this rate [Hz], rounded to whole messages '
           'of samples (0: never)', 0.0, 1000.0),
+    WAIT_FOR_READERS,
 )
 #: node parameters of the safety layer: (name, default, description, lo, hi); the plant
 #: nodes declare them (``eha_sim.ros.sim_node.EXTRAS``), the README ("Bring up your own actuator") explains them
@@ -96,6 +110,7 @@ CONTROLLER_EXTRAS = (
           'controller_state subscriptions (monitor, recorder) have matched, so they record '
           'the run from its first command (the sim waits likewise for sim/ground_truth)',
           0, 100),
+    WAIT_FOR_READERS,
     REALTIME_PRIORITY,
 )
 
@@ -103,6 +118,7 @@ REFERENCE_EXTRAS = (
     Extra('publish_every', 0, 'publish a preview every N samples (0: auto = preview // 2; 1: '
           'every sample); every sample stays covered while N <= preview, and the controller '
           'needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
+    WAIT_FOR_READERS,
 )
 
 #: node name -> its node-local parameters by name

@@ -75,9 +75,7 @@ class ControllerNode(Node):
         self.sub_ref = self.create_subscription(
             contract.REFERENCE.type, contract.REFERENCE.name, self._on_reference,
             contract.REFERENCE.qos(), raw=True)
-        self.sub_state = self.create_subscription(
-            contract.JOINT_STATE_SERIES.type, contract.JOINT_STATE_SERIES.name, self._on_series,
-            contract.JOINT_STATE_SERIES.qos(), raw=True)
+        self.sub_state: Any = None
         self._set_clock = None
         if self.lockstep:  # the node clock follows the sample stamps (no /clock reader)
             self._set_clock = take_clock(self)
@@ -92,11 +90,40 @@ class ControllerNode(Node):
         self._cmd_w = cdr.HorizonWriter(self.joint, self.session)
         self._sig_w = cdr.SignalSeriesWriter(contract.CONTROLLER_SIGNALS)
         self._wait_subs = int(self.extra['wait_for_subscribers'])
+        #: start-up handshake (wait_for_readers >= 0): joint_state_series is subscribed only
+        #: once valve_command and controller_state have their readers (the plant waits for
+        #: this subscription); -1: at once
+        self._handshake = int(self.extra['wait_for_readers'])
+        self._t0 = time.monotonic()
+        self._ready_timer = None
+        if self._handshake < 0:
+            self._subscribe_state()
+        else:
+            self._ready_timer = self.create_timer(0.01, self._check_ready, clock=steady)
         cfg = self.ctrl.cfg
         self.get_logger().info(
             f'{"lockstep" if self.lockstep else "realtime"}: design {cfg.design}, observer '
             f'{"on" if cfg.observer else "off"}, delay_comp {cfg.delay_comp}, horizon '
             f'{self.horizon}, reference lead {cfg.lead_s * 1e3:g} ms, session {self.session}')
+
+    def _subscribe_state(self) -> None:
+        self.sub_state = self.create_subscription(
+            contract.JOINT_STATE_SERIES.type, contract.JOINT_STATE_SERIES.name, self._on_series,
+            contract.JOINT_STATE_SERIES.qos(), raw=True)
+
+    def _check_ready(self) -> None:
+        if self._ready_timer is None or self._ready_timer.is_canceled():
+            return
+        cmd, state = self.pub_cmd.get_subscription_count(), self.pub_state.get_subscription_count()
+        if cmd < 1 + self._handshake or state < self._wait_subs:
+            return
+        self._ready_timer.cancel()  # (not destroyed inside its own callback)
+        self._wait_subs = 0  # matched: nothing to wait for in _on_series
+        self._subscribe_state()
+        self.get_logger().info(
+            f'start-up: valve_command has {cmd} readers, controller_state {state}, '
+            f'{time.monotonic() - self._t0:.2f} s after start: subscribed to '
+            f'{contract.JOINT_STATE_SERIES.name}')
 
     def _build(self) -> None:
         v = self.values

@@ -24,7 +24,8 @@ __all__ = ['Monitor']
 class Monitor:
     """A node in its own context and thread (see the module doc)."""
 
-    def __init__(self, domain: int, rate_hz: float, *, series: bool) -> None:
+    def __init__(self, domain: int, rate_hz: float, *, series: bool,
+                 handshake: bool = False) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
@@ -61,11 +62,16 @@ class Monitor:
         if series:
             # controller_state first; sim/ground_truth only once that one has matched the
             # controller: the sim starts when it sees our ground-truth subscription, so by
-            # then both are matched and no sample of either topic is missed
+            # then both are matched and no sample of either topic is missed.  ``handshake``
+            # (the nodes' wait_for_readers): the controller subscribes to the samples only
+            # once its controller_state has our reader, and the sim waits for that: both now
             self._ctrl_sub = self.node.create_subscription(
                 contract.CONTROLLER_STATE.type, contract.CONTROLLER_STATE.name, self._on_ctrl,
                 contract.CONTROLLER_STATE.qos(), raw=True)
-            self._arm_timer = self.node.create_timer(0.02, self._arm)
+            if handshake:
+                self._truth_sub = self._subscribe_truth()
+            else:
+                self._arm_timer = self.node.create_timer(0.02, self._arm)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = False
@@ -93,10 +99,13 @@ class Monitor:
         if self._matched_at is None:
             self._matched_at = now
         if now - self._matched_at >= 0.5:
-            self._truth_sub = self.node.create_subscription(
-                contract.GROUND_TRUTH.type, contract.GROUND_TRUTH.name, self._on_truth,
-                contract.GROUND_TRUTH.qos(), raw=True)
+            self._truth_sub = self._subscribe_truth()
             self._arm_timer.cancel()
+
+    def _subscribe_truth(self) -> Any:
+        return self.node.create_subscription(
+            contract.GROUND_TRUTH.type, contract.GROUND_TRUTH.name, self._on_truth,
+            contract.GROUND_TRUTH.qos(), raw=True)
 
     def _spin(self) -> None:
         while not self._stop and self.context.ok():

@@ -35,6 +35,9 @@ the controller's topics, and a lockstep run of 500 samples can be over before di
 matched them.  So the recorder subscribes to ``sim/ground_truth`` last: once every loop topic
 (``LOOP_TOPICS``) it records has a publisher matched for ``_MATCH_SETTLE_S``, or after
 ``match_timeout_s`` (default 10 s: a plant without some of them), and says which.
+``eha run`` sets ``defer_ground_truth: false``: there every writer of the loop waits for the
+recorder's readers before its first message (``wait_for_readers``), so it subscribes to
+everything at once.
 """
 
 from __future__ import annotations
@@ -113,6 +116,10 @@ class RecorderNode(Node):
             description='subscribe to sim/ground_truth after this long even if a loop topic '
             'has no publisher yet [s] (see the module doc, start-up)',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=600.0)], **ro))
+        self.declare_parameter('defer_ground_truth', True, ParameterDescriptor(
+            description='subscribe to sim/ground_truth only once the loop topics have '
+            'publishers (see the module doc, start-up); false: at once, for a bring-up whose '
+            "writers wait for this recorder's readers (eha run: wait_for_readers)", **ro))
         self.declare_parameter('expect_samples', 0, ParameterDescriptor(
             description='on stop, keep draining (up to 4 s) until every per-sample topic '
             'holds this many distinct samples; 0 = unknown (drain until 0.2 s quiet)',
@@ -123,7 +130,8 @@ class RecorderNode(Node):
 
         p = {n: self.get_parameter(n).value for n in (
             'output_dir', 'chunk_bytes', 'flush_period_s', 'queue_depth', 'topics',
-            'params_file', 'overrides', 'match_timeout_s', 'expect_samples', 'stop_after_s')}
+            'params_file', 'overrides', 'match_timeout_s', 'expect_samples', 'stop_after_s',
+            'defer_ground_truth')}
         self.expect_samples = int(p['expect_samples'])
         #: distinct stamps (raw sec + nsec) per per-sample topic, for ``expect_samples``
         self._stamps: dict[str, set[bytes]] = {}
@@ -163,7 +171,8 @@ class RecorderNode(Node):
         self._subs = []
         self._depth = int(p['queue_depth'])
         self._loop_subs: dict[str, Any] = {}
-        self._deferred = [t for t in self.topics if t.name == C.GROUND_TRUTH.name]
+        self._deferred = [t for t in self.topics if t.name == C.GROUND_TRUTH.name
+                          and p['defer_ground_truth']]
         for topic in self.topics:
             if topic not in self._deferred:
                 sub = self._subscribe(topic)

@@ -24,6 +24,7 @@ writer (``eha_msgs_py.cdr.TrajectoryCdr``).
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -72,19 +73,46 @@ class ReferenceNode(Node):
             clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.timer = None
         self.sub_first = None
+        self.sub_clock = None
         if self.lockstep:
             # one /clock reader, not two: the time source's own subscription is replaced by
             # this one, which also sets the node clock (rclpy 7.1.6 has no public switch)
             self._set_clock = take_clock(self)
+        #: start-up handshake (wait_for_readers >= 0): the input (/clock or the first
+        #: joint_state_series) is subscribed only once reference has its readers; -1: at once
+        self._handshake = int(self.extra['wait_for_readers'])
+        self._ready_timer = None
+        self._t0 = time.monotonic()
+        if self._handshake < 0:
+            self._subscribe_input()
+        else:
+            self._ready_timer = self.create_timer(
+                0.01, self._check_ready, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(
+            f'{"lockstep" if self.lockstep else "realtime"}: profile {v["profile"]}, '
+            f'{v["preview"]} points per message at {v["rate_hz"]:g} Hz')
+
+    def _subscribe_input(self) -> None:
+        if self.lockstep:
             self.sub_clock = self.create_subscription(contract.CLOCK.type, contract.CLOCK.name,
                                                       self._on_clock, contract.CLOCK.qos())
         else:
             self.sub_first = self.create_subscription(
                 contract.JOINT_STATE_SERIES.type, contract.JOINT_STATE_SERIES.name,
                 self._on_first, contract.JOINT_STATE_SERIES.qos(), raw=True)
-        self.get_logger().info(
-            f'{"lockstep" if self.lockstep else "realtime"}: profile {v["profile"]}, '
-            f'{v["preview"]} points per message at {v["rate_hz"]:g} Hz')
+
+    def _check_ready(self) -> None:
+        if self._ready_timer is None or self._ready_timer.is_canceled():
+            return
+        n = self.pub.get_subscription_count()
+        if n < 1 + self._handshake:
+            return
+        self._ready_timer.cancel()  # (not destroyed inside its own callback)
+        self._subscribe_input()
+        what = contract.CLOCK if self.lockstep else contract.JOINT_STATE_SERIES
+        self.get_logger().info(f'start-up: reference has {n} readers, '
+                               f'{time.monotonic() - self._t0:.2f} s after start: subscribed '
+                               f'to {what.name}')
 
     def _alloc(self, preview: int) -> None:
         self._writer = cdr.TrajectoryCdr([self.joint], (1, 1, 1, 1), preview)

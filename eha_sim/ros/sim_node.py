@@ -139,7 +139,9 @@ class PlantNode(Node):
         self.max_lateness_ns = 0
         self.late_wakeups = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._wait_timer = self.create_timer(0.05, self._check_start, clock=steady)
+        self._handshake = int(x['wait_for_readers'])  #: recorders to wait for (-1: off)
+        self._wait_timer = self.create_timer(0.05 if self._handshake < 0 else 0.01,
+                                             self._check_start, clock=steady)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self._hs_timer = None
         self._tick_timer = None
@@ -284,18 +286,13 @@ class PlantNode(Node):
                 self.safety.fault_text = None
                 self.driver.enable()
                 self.get_logger().info(f'{self.describe()}: device answers now')
-        need = self.extra['wait_for_subscribers']
-        ready = (self.pub_series.get_subscription_count() >= 1
-                 and self.pub_truth.get_subscription_count() >= need)
-        if not self.lockstep:
-            ready = ready and self.sub_cmd.get_publisher_count() >= 1
         now = time.monotonic()
-        if not ready:
+        if not self._loop_ready():
             self._ready_since = None
             return
         if self._ready_since is None:
             self._ready_since = now
-        if not self.lockstep and now - self._ready_since < _SETTLE_S:
+        if self._handshake < 0 and not self.lockstep and now - self._ready_since < _SETTLE_S:
             return
         self._wait_timer.cancel()  # (destroying a timer inside its own callback upsets
         # the EventsExecutor's timer bookkeeping in rclpy 7.1.6)
@@ -311,6 +308,27 @@ class PlantNode(Node):
             self.loop.epoch_ns = self.get_clock().now().nanoseconds + self.dt_ns
             self.epoch_mono = time.monotonic_ns() + self.dt_ns
             self._tick_timer = self.create_timer(period * 1e-9, self._on_tick)
+
+    def _loop_ready(self) -> bool:
+        """Every reader sample 0 must reach is matched (see ``wait_for_readers``)."""
+        need = self.extra['wait_for_subscribers']
+        if self.pub_truth.get_subscription_count() < need:
+            return False
+        if not self.lockstep and self.sub_cmd.get_publisher_count() < 1:
+            return False
+        rec = self._handshake
+        if rec < 0:  # off: one joint_state_series reader, then _SETTLE_S
+            return self.pub_series.get_subscription_count() >= 1
+        # the controller (it subscribes once its own writers are matched) and, in realtime,
+        # the reference (it takes its t = 0 from the first sample; likewise), and the
+        # recorders on every topic of the sample
+        loop = 1 if self.lockstep else 2
+        return (self.pub_series.get_subscription_count() >= loop + rec
+                and self.pub_applied.get_subscription_count() >= rec
+                and (not self._joint_states_every
+                     or self.pub_joint_states.get_subscription_count() >= rec)
+                and (self.pub_clock is None
+                     or self.pub_clock.get_subscription_count() >= 1 + rec))
 
     def _republish_first(self) -> None:
         if not self.handshake:
