@@ -356,8 +356,10 @@ def test_eha_run_records_and_reports_a_lockstep_run_matching_offline(tmp_path: P
     assert m['samples'] == offline['samples'] == m['samples_expected']
     assert m['rms_e1_m'] == pytest.approx(offline['rms_e1_m'], rel=1e-6)
     assert m['peak_abs_u_A'] == pytest.approx(offline['peak_abs_u_A'], rel=1e-6)
+    # eha run's writers wait for the recorder's readers (wait_for_readers): it subscribes to
+    # everything at once (defer_ground_truth false), and the bag is still complete (above)
     log = (tmp_path / 'logs' / 'eha_recorder.log').read_text()
-    assert 'subscribed to sim/ground_truth (all 5 loop topics matched' in log, log[-2000:]
+    assert 'subscribed to sim/ground_truth' not in log, log[-2000:]
 
 
 def test_ground_truth_subscription_waits_for_the_loop_topics_then_times_out(tmp_path: Path):

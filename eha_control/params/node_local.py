@@ -16,7 +16,8 @@ from typing import Any
 
 __all__ = ['CONTROLLER_EXTRAS', 'DEVICE_SAFETY', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL',
            'PLANT_EXTRAS', 'REALTIME_PRIORITY', 'RECORDER_EXTRAS', 'RECORDER_PRIORITY_BELOW',
-           'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS', 'recorder_priority']
+           'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS', 'WAIT_FOR_READERS',
+           'recorder_priority']
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,18 @@ REALTIME_PRIORITY = Extra(
     '0: normal scheduling.  Needs CAP_SYS_NICE or an rtprio limit; if refused the node warns '
     'and runs on.  Ignored in lockstep', 0, 98)
 
+#: node-local on the loop's nodes (plant, controller, reference): eha run's start-up handshake
+WAIT_FOR_READERS = Extra(
+    'wait_for_readers', -1, 'start-up handshake (eha run sets it): the recorders (readers of '
+    'every topic) that each topic of this node must have matched, writer side, with the '
+    "loop's own readers, before the node's first message: the plant waits for the "
+    "controller's and (realtime) the reference's joint_state_series readers, the "
+    "controller for the plant's valve_command reader, the reference for the controller's "
+    'reference reader; the controller and the reference subscribe to their input only then, '
+    'so the plant starts once the whole loop and its observers can hear it, with no settling '
+    "time.  -1: off (the plant waits for one joint_state_series reader and the controller's "
+    'valve_command writer, then 0.3 s)', -1, 100)
+
 #: the run's length and reporting (set by ``eha run`` itself)
 SIM_RUN_EXTRAS = (
     Extra('duration', 0.0, 'run length [s]; the sim stops after round(duration*rate)+1 samples '
@@ -49,6 +62,7 @@ SIM_RUN_EXTRAS = (
     Extra('joint_states_rate', 50.0, 'publish the newest sample on joint_states (for RViz, '
           'robot_state_publisher, PlotJuggler) at this rate [Hz], rounded to whole messages '
           'of samples (0: never)', 0.0, 1000.0),
+    WAIT_FOR_READERS,
 )
 #: node parameters of the safety layer: (name, default, description, lo, hi); the plant
 #: nodes declare them (``eha_sim.ros.sim_node.EXTRAS``), the README ("Bring up your own actuator") explains them
@@ -102,6 +116,7 @@ CONTROLLER_EXTRAS = (
           'controller_state subscriptions (monitor, recorder) have matched, so they record '
           'the run from its first command (the sim waits likewise for sim/ground_truth)',
           0, 100),
+    WAIT_FOR_READERS,
     REALTIME_PRIORITY,
 )
 
@@ -109,6 +124,7 @@ REFERENCE_EXTRAS = (
     Extra('publish_every', 0, 'publish a preview every N samples (0: auto = preview // 2; 1: '
           'every sample); every sample stays covered while N <= preview, and the controller '
           'needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
+    WAIT_FOR_READERS,
 )
 
 #: how far below the loop's SCHED_FIFO priority ``eha run`` puts the recorder's
@@ -142,6 +158,9 @@ RECORDER_EXTRAS = (
           'custom_data'),
     Extra('match_timeout_s', 10.0, 'subscribe to sim/ground_truth after this long even if a '
           'loop topic has no publisher yet [s]', 0.0, 600.0),
+    Extra('defer_ground_truth', True, 'subscribe to sim/ground_truth only once the loop topics '
+          'have publishers (see the recorder module doc, start-up); false: at once, for a '
+          "bring-up whose writers wait for this recorder's readers (eha run: wait_for_readers)"),
     Extra('expect_samples', 0, 'on stop, keep draining (up to 4 s) until every series topic '
           'holds this many distinct samples; 0 = unknown (drain until 0.2 s quiet)',
           0, 2**31 - 1),

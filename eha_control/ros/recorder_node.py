@@ -48,6 +48,9 @@ the controller's topics, and a lockstep run can be over before discovery has mat
 So the recorder subscribes to ``sim/ground_truth`` last: once every loop topic
 (``LOOP_TOPICS``) it records has a publisher matched for ``_MATCH_SETTLE_S``, or after
 ``match_timeout_s`` (default 10 s: a plant without some of them), and says which.
+``eha run`` sets ``defer_ground_truth: false``: there every writer of the loop waits for the
+recorder's readers before its first message (``wait_for_readers``), so it subscribes to
+everything at once.
 """
 
 from __future__ import annotations
@@ -215,7 +218,8 @@ class RecorderNode(Node):
     def _subscribe_all(self) -> None:
         self._subs: list[Any] = []
         self._loop_subs: dict[str, Any] = {}
-        self._deferred = [t for t in self.topics if t.name == C.GROUND_TRUTH.name]
+        self._deferred = [t for t in self.topics if t.name == C.GROUND_TRUTH.name
+                          and self.p['defer_ground_truth']]
         for topic in self.topics:
             if topic not in self._deferred:
                 sub = self._subscribe(topic)
