@@ -13,6 +13,14 @@ messages and timers; the decisions are here and unit-tested without ROS:
   sample not yet published (``future``), answering a sample more than ``max_age`` samples
   behind the newest published (``stale``: judged by sequence, never by another host's clock),
   or not one current per consecutive sample after the one it answers (``malformed``);
+* **one commander at a time**: the plant takes commands from one controller session (the
+  command's ``header.frame_id``) at a time.  The first admitted command's session holds the
+  plant; a command of any other session is refused (``foreign_session``) until the holder
+  has been silent (no command of its session received, admitted or not) for
+  ``session_timeout_ns`` on this host's receipt clock; then the next admissible command of
+  another session takes over (``session_changes``, ``last_change``).  An empty frame_id is
+  one session like any other (the anonymous one: every publisher without a session shares
+  it, so the plant cannot tell two of them apart);
 * **round trip**: a command's receipt time minus the publication time of the message whose
   newest sample it answers, both on this host's monotonic clock;
 * **lockstep**: ``ready(k)``: sample k may be integrated once the command due for it (the one
@@ -73,6 +81,8 @@ class PlantTiming:
     delay: int = 1  #: command deadline [samples]
     n_samples: int = 0  #: samples in the run (0: until shut down)
     max_age: int = 20  #: a command answering a sample this many behind the newest is stale
+    #: a session silent this long (receipt clock) loses the plant to the next one [ns]
+    session_timeout_ns: int = 10_000_000
 
 
 class PlantLoop:
@@ -93,6 +103,11 @@ class PlantLoop:
         self.first_pub_ns: int | None = None
         self._first_k = 0
         self.last_pub_ns: int | None = None
+        self.session: str | None = None  #: the controller session holding the plant
+        self.session_rx_ns = 0  #: receipt of the holder's newest command (admitted or not)
+        self.session_changes = 0  #: sessions that took the plant (the first one counts)
+        #: the newest change: (previous session or None, new session, previous one's silence ns)
+        self.last_change: tuple[str | None, str, int] | None = None
 
     # -- the sample clock --------------------------------------------------------------
     def stamp(self, k: int) -> int:
@@ -146,11 +161,30 @@ class PlantLoop:
 
     # -- commands ------------------------------------------------------------------------
     def admit(self, answered_ns: int, points: Sequence[tuple[int, float]], rx_ns: int,
-              now_sample_ns: int | None = None) -> Horizon | str:
+              now_sample_ns: int | None = None, session: str = '') -> Horizon | str:
         """The command as a ``Horizon`` of sample indices, or why it is refused (see the
         module doc).  ``points`` = [(sample stamp_ns, current)]; ``now_sample_ns``, in
         realtime, the time of the newest due sample on the sample clock (a command whose
-        first sample is already past it is late, still admitted: its later elements count)."""
+        first sample is already past it is late, still admitted: its later elements count);
+        ``session``: the controller session that sent it (``header.frame_id``)."""
+        holder = self.session
+        if holder is not None and session != holder:
+            if rx_ns - self.session_rx_ns <= self.timing.session_timeout_ns:
+                return 'foreign_session'
+        elif holder is not None:
+            self.session_rx_ns = rx_ns  # the holder is not silent, whatever its command is
+        why = self._judge(answered_ns, points)
+        if why:
+            return why
+        if session != holder:  # the first commander, or a take-over from a silent one
+            self.last_change = (holder, session, rx_ns - self.session_rx_ns
+                                if holder is not None else 0)
+            self.session, self.session_rx_ns = session, rx_ns
+            self.session_changes += 1
+        return self._accept(answered_ns, points, rx_ns, now_sample_ns)
+
+    def _judge(self, answered_ns: int, points: Sequence[tuple[int, float]]) -> str:
+        """'' if the command fits the sample grid and the samples published, else why not."""
         dt, epoch = self.timing.dt_ns, self.epoch_ns
         j, rem = divmod(answered_ns - epoch, dt)
         if rem or j < 0:
@@ -165,6 +199,12 @@ class PlantLoop:
         if rem or first <= j or any(t != epoch + (first + i) * dt
                                     for i, (t, _u) in enumerate(points)):
             return 'malformed'
+        return ''
+
+    def _accept(self, answered_ns: int, points: Sequence[tuple[int, float]], rx_ns: int,
+                now_sample_ns: int | None) -> Horizon:
+        j = (answered_ns - self.epoch_ns) // self.timing.dt_ns
+        first = (points[0][0] - self.epoch_ns) // self.timing.dt_ns
         self.newest_answered = j
         self.commands += 1
         if j > self.published - 4096:
@@ -192,5 +232,7 @@ class PlantLoop:
             'rtt_p50_s': self.rtt.percentile(0.50),
             'rtt_p99_s': self.rtt.percentile(0.99),
             'rtt_max_s': self.rtt.max_ns * 1e-9 if self.rtt.n else None,
+            'commander_session': self.session,
+            'commander_changes': self.session_changes,
             'done': self.done,
         }

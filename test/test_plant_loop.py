@@ -74,3 +74,55 @@ def test_summary_has_the_figures_the_run_reports():
         assert key in s
     with pytest.raises(TypeError):
         PlantTiming()  # the sample period is not optional
+
+
+# -- one commander at a time ---------------------------------------------------------------
+
+def _published(loop: PlantLoop, n: int) -> PlantLoop:
+    for k in range(n):
+        rows = loop.add(Reading(k, 0.0, 0.0, 0.0))
+        if rows is not None:
+            loop.published_message(rows, k * MS)
+    return loop
+
+
+def _cmd(loop: PlantLoop, answered: int, rx_ns: int, session: str):
+    st = loop.stamp
+    pts = [(st(answered + 4 + i), 0.01) for i in range(8)]
+    return loop.admit(st(answered), pts, rx_ns, session=session)
+
+
+def test_one_session_holds_the_plant_until_it_is_silent_for_the_timeout():
+    loop = _published(_loop(n_samples=0, max_age=50, session_timeout_ns=10 * MS), 40)
+    assert loop.session is None and loop.session_changes == 0
+    assert _cmd(loop, 4, 100 * MS, 'ctrl-a').answered == 4  # the first session takes it
+    assert loop.session == 'ctrl-a' and loop.last_change == (None, 'ctrl-a', 0)
+    # another session is refused while the holder speaks, however good its command is
+    assert _cmd(loop, 9, 105 * MS, 'ctrl-b') == 'foreign_session'
+    assert _cmd(loop, 9, 110 * MS, 'ctrl-b') == 'foreign_session'  # 10 ms: not yet silent
+    assert loop.newest_answered == 4 and loop.commands == 1
+    # a refused command of the holder still shows it is alive: no take-over 10 ms later
+    assert _cmd(loop, 4, 108 * MS, 'ctrl-a') == 'duplicate'
+    assert _cmd(loop, 14, 117 * MS, 'ctrl-b') == 'foreign_session'
+    assert _cmd(loop, 9, 112 * MS, 'ctrl-a').answered == 9
+    # silent for more than the timeout: the next admissible command of another session
+    # takes the plant (a refused one does not)
+    assert _cmd(loop, 9, 130 * MS, 'ctrl-b') == 'duplicate'  # answers what was answered
+    assert loop.session == 'ctrl-a'
+    h = _cmd(loop, 14, 131 * MS, 'ctrl-b')
+    assert h.answered == 14 and loop.session == 'ctrl-b' and loop.session_changes == 2
+    assert loop.last_change == ('ctrl-a', 'ctrl-b', 19 * MS)
+    # ... and now the old holder is the foreign one
+    assert _cmd(loop, 19, 132 * MS, 'ctrl-a') == 'foreign_session'
+    s = loop.summary()
+    assert s['commander_session'] == 'ctrl-b' and s['commander_changes'] == 2
+
+
+def test_an_empty_session_is_the_anonymous_one():
+    """frame_id '' is one session: every publisher without a session id shares it."""
+    loop = _published(_loop(n_samples=0, max_age=50), 40)
+    assert _cmd(loop, 4, 100 * MS, '').answered == 4
+    assert loop.session == ''
+    assert _cmd(loop, 9, 101 * MS, '').answered == 9  # (another anonymous publisher alike)
+    assert _cmd(loop, 14, 102 * MS, 'ctrl-a') == 'foreign_session'
+    assert loop.admit(loop.stamp(14), [(loop.stamp(18), 0.0)], 103 * MS).answered == 14

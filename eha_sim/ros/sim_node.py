@@ -11,7 +11,8 @@ Per message of samples (``samples_per_message``, M) the node publishes
 ``joint_state_series`` (the loop's input), ``applied_current`` and, when the device knows it,
 ``sim/ground_truth``; ``joint_states`` carries the newest sample at ``joint_states_rate`` for
 the standard tools.  Every ``valve_command`` is admitted or refused (counted), saturated and
-forwarded to the device.  A ``DriverError`` puts the plant in its safe state (0 A, an error
+forwarded to the device; the plant takes them from one controller session (``frame_id``) at a
+time, until that one is silent for ``command_timeout`` (``PlantLoop.admit``).  A ``DriverError`` puts the plant in its safe state (0 A, an error
 log line, an ERROR on ``/diagnostics``) and it keeps trying; it never exits for a device
 fault.  ``SimNode`` is ``PlantNode`` over ``SimDriver``; ``eha_sim.ros.driver_node.DriverNode``
 is the same node over a UDP device.
@@ -102,7 +103,8 @@ class PlantNode(Node):
         duration = x['duration']
         n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
         self.timing = PlantTiming(self.dt_ns, batch, delay, n_samples,
-                                  max(1, round(x['max_command_age'] * 1e9 / self.dt_ns)))
+                                  max(1, round(x['max_command_age'] * 1e9 / self.dt_ns)),
+                                  session_timeout_ns=int(x['command_timeout'] * 1e9))
         self.loop = PlantLoop(self.timing)
         self.device = HorizonBuffer(
             delay, batch, None if self.lockstep else int(x['command_timeout'] * 1e9),
@@ -418,7 +420,7 @@ class PlantNode(Node):
     def _on_command(self, data: bytes) -> None:
         rx = time.monotonic_ns()
         try:
-            answered, _session, points = cdr.read_horizon_cdr(data, self.joint)
+            answered, session, points = cdr.read_horizon_cdr(data, self.joint)
         except contract.ContractError as exc:
             self._reject('malformed', str(exc))
             return
@@ -430,12 +432,18 @@ class PlantNode(Node):
             return
         now_sample = (None if self.lockstep else
                       self.loop.stamp((rx - self.epoch_mono) // self.dt_ns))
-        horizon = self.loop.admit(answered, points, rx, now_sample)
+        horizon = self.loop.admit(answered, points, rx, now_sample, session)
         if isinstance(horizon, str):
-            if horizon != 'duplicate':  # (a reply to a re-published handshake message)
+            if horizon == 'foreign_session':
+                self._reject(horizon, f'from session {session!r}: the plant takes commands '
+                             f'from {self.loop.session!r} until it is silent for '
+                             'command_timeout')
+            elif horizon != 'duplicate':  # (a reply to a re-published handshake message)
                 self._reject(horizon, f'answers sample stamp {answered} ns, newest '
                              f'published {self.loop.stamp(self.loop.published)} ns')
             return
+        if self.loop.session_changes != self._session_changes:
+            self._session_changed()
         self._last_rx_ns = rx
         currents = self.safety.admit(horizon.currents)
         if currents is not None:
@@ -450,6 +458,20 @@ class PlantNode(Node):
                 if self._hs_timer is not None:
                     self._hs_timer.cancel()
             self._advance_lockstep()
+
+    _session_changes = 0
+
+    def _session_changed(self) -> None:
+        """A controller session took the plant (the first, or after the holder fell silent)."""
+        self._session_changes = self.loop.session_changes
+        old, new, silent_ns = self.loop.last_change or (None, '', 0)
+        if old is None:
+            self.get_logger().info(f'commands from controller session {new!r}; other sessions '
+                                   'are refused while it is not silent for command_timeout')
+        else:
+            self.get_logger().warning(
+                f'controller session {new!r} takes over from {old!r}, silent for '
+                f'{silent_ns * 1e-6:.1f} ms (> command_timeout)')
 
     # -- reporting ----------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
