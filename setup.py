@@ -3,7 +3,8 @@
 Works both ways:
 
 * ``colcon build`` (ament_python) installs the console scripts to ``lib/eha_joint/<exe>`` (see
-  ``setup.cfg``) and the data files to ``share/`` so ``ros2 run eha_joint <exe>`` finds them;
+  ``setup.cfg``) and the data files to ``share/`` so ``ros2 run eha_joint <exe>`` finds them
+  (and ``ros2 launch eha_joint eha.launch.xml`` its launch files);
 * ``pip install -e .`` puts the console scripts in the venv's ``bin/``; it installs no
   ``data_files``, and ``eha_control.params.config_path`` finds ``config/`` in the source tree.
 """
@@ -23,6 +24,7 @@ setup(
         ('share/ament_index/resource_index/packages', [f'resource/{package_name}']),
         (f'share/{package_name}', ['package.xml']),
         (f'share/{package_name}/config', sorted(glob('config/*.yaml'))),
+        (f'share/{package_name}/launch', sorted(glob('launch/*.launch.xml'))),
     ],
     python_requires='>=3.11',
     # rclpy and the message packages come from ROS (apt, or the ros-jazzy-* wheels), not from here.

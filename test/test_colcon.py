@@ -36,7 +36,7 @@ EXES = (
     'eha_composed',
 )
 #: What a colcon workspace needs of the source tree.
-SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'config',
+SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'config', 'launch',
            'eha_control', 'eha_sim', 'eha_msgs_py')
 BUILD_TIMEOUT_S = 180
 
@@ -125,6 +125,10 @@ def _assert_ros2_run_layout(prefix: Path, names: tuple[str, ...] | list[str]) ->
     assert shipped, 'config/ has no *.yaml to install'
     installed = sorted(p.name for p in (prefix / 'share' / PKG / 'config').glob('*.yaml'))
     assert installed == shipped
+    # what `ros2 launch eha_joint <file>` finds (test_launch_files.py checks their contents)
+    launch = sorted(p.name for p in (REPO / 'launch').glob('*.launch.xml'))
+    assert launch, 'launch/ has no *.launch.xml to install'
+    assert sorted(p.name for p in (prefix / 'share' / PKG / 'launch').glob('*.launch.xml')) == launch
     lib = prefix / 'lib' / PKG
     for name in names:
         exe = lib / name
