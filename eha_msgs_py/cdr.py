@@ -16,7 +16,8 @@ from typing import Any
 from eha_msgs_py.errors import ContractError, joint_index, require_finite
 
 __all__ = ['HorizonWriter', 'JointStateCdr', 'SeriesWriter', 'SignalSeriesWriter',
-           'StateSeriesWriter', 'StateWriter', 'TrajectoryCdr', 'clock_cdr', 'read_horizon_cdr',
+           'StateSeriesWriter', 'StateWriter', 'TrajectoryCdr', 'clock_cdr', 'header_stamp_cdr',
+           'read_horizon_cdr',
            'read_reference_cdr', 'read_signal_series_cdr', 'read_state_series_cdr',
            'read_trajectory_cdr', 'trajectory_span']
 
@@ -429,6 +430,12 @@ def read_signal_series_cdr(data: bytes, what: str = 'signal series'
     (signal names, [(sample stamp_ns, values)])."""
     base, _frame, names, points = _cdr(what, _trajectory_cdr, data)
     return names, [(base + off, pos) for off, pos, _v, _a, _e in points]
+
+
+def header_stamp_cdr(data: bytes, what: str = 'message') -> int:
+    """``header.stamp`` [ns] of a serialized message that begins with a ``std_msgs/Header``
+    (``JointState``, ``JointTrajectory``), without reading the rest."""
+    return _cdr(what, _Cdr.time_ns, data)
 
 
 def trajectory_span(data: bytes) -> tuple[int, int]:

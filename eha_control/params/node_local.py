@@ -103,6 +103,10 @@ REFERENCE_EXTRAS = (
     Extra('publish_every', 0, 'publish a preview every N samples (0: auto = preview // 2; 1: '
           'every sample); every sample stays covered while N <= preview, and the controller '
           'needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
+    Extra('clock_tolerance', 1.0, 'realtime: the first joint_state_series sample (the '
+          'profile\'s t = 0) is refused when its stamp is further than this from this '
+          'node\'s clock [s]; after it the previews follow the plant\'s stamps against this '
+          'host\'s receipt times, whatever the clocks say', 1.0e-3, 1.0e6),
 )
 
 #: node name -> its node-local parameters by name

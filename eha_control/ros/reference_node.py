@@ -5,8 +5,15 @@ grid, from its stamp on: point i is at stamp + i / rate.
 
 * realtime (``use_sim_time: false``): the profile's t = 0 is the stamp of the first
   ``joint_state_series`` sample (so plant and reference share one timeline and one grid); from then
-  a wall-clock timer at ``rate_hz`` publishes the preview that starts at the current sample,
-  every ``publish_every`` samples (default ``preview // 2``, see below).
+  a timer publishes the preview that starts at the plant's current sample, every
+  ``publish_every`` samples (default ``preview // 2``, see below).  The plant's current
+  sample is taken from the plant's own stamps against this host's receipt times
+  (``eha_control.core.remote_clock.RemoteClock``: the first ``joint_state_series`` message,
+  then every ``joint_states`` one), never from this node's clock, so a plant on another host
+  whose clock is off by any amount within ``clock_tolerance`` gets the same previews.  That
+  first sample is refused (and the next one waited for) when its stamp is further than
+  ``clock_tolerance`` from this node's clock: a sample from a plant long gone, or hosts
+  whose clocks disagree that much.
 * lockstep (``use_sim_time: true``): t = 0 is sim time 0 and ``/clock`` ticks (one per
   message of samples) drive the stream: the preview from tick j is published when j has
   advanced by ``publish_every`` samples since the last one, and again when a tick is
@@ -24,6 +31,7 @@ writer (``eha_msgs_py.cdr.TrajectoryCdr``).
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -31,6 +39,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from eha_control import params
+from eha_control.core.remote_clock import RemoteClock
 from eha_control.params.node_local import REFERENCE_EXTRAS
 from eha_control.ros.parameters import declare_extras, declare_schema, guard_live_changes
 from eha_control.ros.runtime import diagnostic_array, run_node, take_clock
@@ -57,6 +66,9 @@ class ReferenceNode(Node):
         self.dt_ns = round(1e9 / v['rate_hz'])
         self.epoch_ns: int | None = 0 if self.lockstep else None
         self.last_j = -1
+        #: realtime: the plant's clock on this host's monotonic one (from stamps and receipts)
+        self.plant_clock = RemoteClock()
+        self.sub_sync = None
         guard_live_changes(self, SECTION, self._apply)
         self.pub = self.create_publisher(contract.REFERENCE.type, contract.REFERENCE.name,
                                          contract.REFERENCE.writer_qos())
@@ -68,7 +80,11 @@ class ReferenceNode(Node):
             1.0, lambda: self.pub_diag.publish(diagnostic_array(
                 self, 'streaming' if self.published else 'waiting for the first sample',
                 {'previews': self.published, 'last_start_sample': self.last_j,
-                 'profile': self.values['profile']})),
+                 'profile': self.values['profile'],
+                 'plant_clock_offset_s': (None if self.plant_clock.offset_ns is None else
+                                          self.plant_clock.offset_ns * 1e-9),
+                 'plant_clock_observations': self.plant_clock.observations,
+                 'plant_clock_refused': self.plant_clock.refused})),
             clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.timer = None
         self.sub_first = None
@@ -99,13 +115,16 @@ class ReferenceNode(Node):
         self.get_logger().info(f'parameters changed: {changed}')
 
     def _on_first(self, data: bytes) -> None:
+        rx = time.monotonic_ns()
         if self.epoch_ns is not None:
             return
+        tolerance = int(self.extra['clock_tolerance'] * 1e9)
         try:  # the profile's t = 0: only from a valid, current sample
-            stamp = cdr.read_state_series_cdr(data, self.values['joint_name'])[0][0]
+            samples = cdr.read_state_series_cdr(data, self.values['joint_name'])
+            stamp = samples[0][0]
             contract.check_stamp(stamp, self.get_clock().now().nanoseconds,
                                  contract.JOINT_STATE_SERIES.name,
-                                 max_age_ns=1_000_000_000, future_ns=1_000_000_000)
+                                 max_age_ns=tolerance, future_ns=tolerance)
         except contract.ContractError as exc:
             self.rejected = getattr(self, 'rejected', 0) + 1
             if self.rejected <= 10 or self.rejected % 1000 == 0:  # (only until the first)
@@ -113,8 +132,15 @@ class ReferenceNode(Node):
                                           f'far): {exc}')
             return
         self.epoch_ns = stamp
-        self.get_logger().info(f'profile t = 0 at the first joint_state_series sample '
-                               f'({self.epoch_ns * 1e-9:.6f} s)')
+        self.plant_clock.observe(samples[-1][0], rx)  # (sent when its newest sample was due)
+        self.get_logger().info(
+            f'profile t = 0 at the first joint_state_series sample ({self.epoch_ns * 1e-9:.6f} '
+            f's; the plant clock is {(stamp - self.get_clock().now().nanoseconds) * 1e-3:+.0f} '
+            'us from this node\'s, latency included)')
+        # the plant's clock from now on: every joint_states (the newest sample, 50 Hz)
+        self.sub_sync = self.create_subscription(
+            contract.JOINT_STATES.type, contract.JOINT_STATES.name, self._on_sync,
+            contract.JOINT_STATES.qos(), raw=True)
         self.publish_from(0)
         # one timer per stride (not per sample): the preview's start is taken from the clock
         self.timer = self.create_timer(self.stride * self.dt_ns * 1e-9, self._on_tick)
@@ -130,9 +156,19 @@ class ReferenceNode(Node):
         if self.sub_first is not None:  # not from its own callback (EventsExecutor)
             sub, self.sub_first = self.sub_first, None
             self.destroy_subscription(sub)
-        j = (self.get_clock().now().nanoseconds - (self.epoch_ns or 0)) // self.dt_ns
+        now = self.plant_clock.now(time.monotonic_ns())  # the plant's time, on its clock
+        j = (now - (self.epoch_ns or 0)) // self.dt_ns
         if j > self.last_j:  # the timer sets the cadence
             self.publish_from(j)
+
+    def _on_sync(self, data: bytes) -> None:
+        """``joint_states``: the newest sample's stamp, sent when it was due (plant clock)."""
+        rx = time.monotonic_ns()
+        try:
+            stamp = cdr.header_stamp_cdr(data, contract.JOINT_STATES.name)
+        except contract.ContractError:
+            return
+        self.plant_clock.observe(stamp, rx)
 
     def _on_clock(self, msg: Any) -> None:
         self._set_clock(msg)
