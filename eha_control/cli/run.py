@@ -9,6 +9,15 @@ with ``--no-record`` from the monitor's samples; ``--json``: the keys of ``eha s
 plus the live loop's: samples planned/published/fresh/buffered/uncovered, RTT percentiles,
 ``first_sample_s``, CPU per process and in total).
 
+``--only plant|control`` starts one side, for two hosts (``docs/two_hosts.md``): the plant
+(the sim, or ``--plant emulator``'s driver and emulator) or the control side (controller,
+reference, recorder unless ``--no-record``).  Each side prints the same progress and summary as
+far as it can know them: the plant side its own summary file (no tracking error: the
+reference is on the other host); the control side the plant's figures from its last
+``/diagnostics`` (which carry the plant's summary), the controller's ``/diagnostics`` and
+the bag's report (or, with ``--no-record``, the monitor's metrics).  The control side's run
+ends when the plant's ``/diagnostics`` say it is done.
+
 Exit codes: 0 run complete and every node exited cleanly; 1 a node failed, or the run did
 not complete; 2 bad usage or bad parameters; 130 interrupted.
 """
@@ -79,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                     'temporary directory, removed after a clean run)')
     ap.add_argument('--verbose', '-v', action='store_true',
                     help="show the nodes' log output on stderr as it comes")
+    add_side_arguments(ap)
     from eha_control.cli import recording
 
     recording.add_arguments(ap)
@@ -155,6 +165,9 @@ def resolve(opts: argparse.Namespace) -> RunPlan:
         bag = recording.bag_dir(opts)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if getattr(opts, 'only', None) == 'plant':
+        bag = None  # the recorder runs on the control side
+    _check_side(opts)
     plan = RunPlan(opts, params_file, values, overrides, timing, bag, lockstep, rate)
     sim, ctl = values['eha_sim'], values['eha_controller']
     if sim['command_delay'] != ctl['delay_comp']:
@@ -187,12 +200,16 @@ def launch(plan: RunPlan, monitor: Monitor) -> tuple[dict[str, subprocess.Popen[
     """Start the processes (the emulator first, the plant, the controller, the reference,
     the recorder); their log files."""
     opts = plan.opts
+    only = getattr(opts, 'only', None)
     specs = process_specs(plan.overrides, lockstep=plan.lockstep, duration=opts.duration,
-                          summary_file=plan.summary_file, monitors=monitor.watchers,
+                          summary_file=plan.summary_file,
+                          # the plant side waits for the other host's ground-truth readers
+                          monitors=opts.readers if only == 'plant' else monitor.watchers,
                           record=plan.bag, params_file=plan.params_file, plant=opts.plant,
                           device_port=free_udp_port(), one_process=opts.one_process,
                           realtime_priority=0 if plan.lockstep else opts.realtime_priority,
                           expect_samples=plan.planned)
+    specs = side_specs(specs, only)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs: dict[str, Any] = {}
     for s in specs:
@@ -230,7 +247,7 @@ def supervise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor:
         while True:
             time.sleep(0.1)
             now = time.monotonic()
-            if plan.summary_file.exists():
+            if _run_over(plan, monitor):
                 sup.cpu_end, sup.t_end = cpu_now(procs), now  # the loop's end: CPU stops here
                 _wait_for_monitor(plan, monitor)
                 sup.status = 'complete'
@@ -282,7 +299,7 @@ def supervise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor:
 
 
 def _wait_for_monitor(plan: RunPlan, monitor: Monitor) -> None:
-    published = _summary(plan.summary_file).get('samples_published', plan.planned)
+    published = _plant_summary(plan, monitor).get('samples_published', plan.planned)
     end = time.monotonic() + 2.0
     while time.monotonic() < end and not monitor.caught_up(published):
         time.sleep(0.05)
@@ -303,10 +320,13 @@ def _summary(path: Path) -> dict[str, Any]:
 def summarise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor: Monitor,
               sup: Supervision, t_start: float) -> dict[str, Any]:
     """The metrics and the run's figures (after the nodes stopped)."""
-    summary = _summary(plan.summary_file)
+    summary = _plant_summary(plan, monitor)
     values, opts = plan.values, plan.opts
+    only = getattr(opts, 'only', None)
     result: dict[str, Any] = {}
-    if plan.bag is None:
+    if only == 'plant':
+        result.update(_plant_side_metrics())
+    elif plan.bag is None:
         result.update(_monitor_metrics(monitor, values, opts.duration, plan.rate))
     else:
         from eha_control.cli import recording
@@ -329,7 +349,9 @@ def summarise(plan: RunPlan, procs: dict[str, subprocess.Popen[bytes]], monitor:
                 'commands_received', 'rtt_p50_s', 'rtt_p99_s', 'rtt_max_s', 'late_wakeups',
                 'max_wakeup_lateness_s', 'stroke_contacts', 'rejected_total'):
         result[key] = summary.get(key)
-    first_ns = summary.get('first_publish_mono_ns')
+    result.update(_side_figures(plan, monitor, summary))
+    # (the plant's monotonic clock: comparable with ours only on the plant's host)
+    first_ns = summary.get('first_publish_mono_ns') if only != 'control' else None
     result['first_sample_s'] = (first_ns * 1e-9 - t_start) if isinstance(first_ns, int) else (
         (sup.t_first - t_start) if sup.t_first is not None else None)
     result.update(_cpu(plan, sup, summary))
@@ -406,6 +428,11 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.monotonic()
     for w in plan.warnings:
         print(f'eha run: warning: {w}', file=err)
+    if getattr(opts, 'only', None):
+        why = _side_environment()
+        if why:
+            print(f'eha run: {why}', file=err)
+            return 2
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if not os.environ.get('ROS_DOMAIN_ID'):
         os.environ['ROS_DOMAIN_ID'] = str(choose_domain_id())
@@ -417,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     plan.summary_file.unlink(missing_ok=True)
     t = plan.timing
     prio = 0 if plan.lockstep else opts.realtime_priority
-    print(f'eha run: {opts.mode}, plant {opts.plant}'
+    print(f'eha run: {opts.mode}, {_side_text(opts)}'
           f'{" (one process)" if opts.one_process else ""}, {opts.duration:g} s, '
           f'{t.batch} samples per message, deadline {t.delay}, horizon {t.horizon}, '
           f'real-time priority {f"SCHED_FIFO {prio}" if prio else "off"}, params '
@@ -429,7 +456,8 @@ def main(argv: list[str] | None = None) -> int:
         raise KeyboardInterrupt  # SIGTERM/SIGHUP: stop the nodes as for Ctrl-C
 
     old_handlers = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    monitor = Monitor(plan.domain, plan.rate, series=plan.bag is None)
+    monitor = Monitor(plan.domain, plan.rate,
+                      series=plan.bag is None and getattr(opts, 'only', None) != 'plant')
     gc.collect()
     gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -471,6 +499,114 @@ def main(argv: list[str] | None = None) -> int:
     if sup.status == 'interrupted':
         return 130
     return 0
+
+
+# --------------------------------------------------------------------- one side (issue 13)
+#: the processes of each side of ``--only`` (the plant side's emulator is its device)
+SIDES = {'plant': frozenset({'eha_sim', 'eha_emulator'}),
+         'control': frozenset({'eha_controller', 'eha_reference', 'eha_recorder'})}
+
+
+def add_side_arguments(ap: argparse.ArgumentParser) -> None:
+    """``--only plant|control`` and ``--readers``."""
+    g = ap.add_argument_group('two hosts (docs/two_hosts.md)')
+    g.add_argument('--only', choices=tuple(SIDES), default=None,
+                   help='start one side only: plant (the sim, or with --plant emulator the '
+                   'driver node and the emulator) or control (the controller, the reference '
+                   'and, unless --no-record, the recorder).  Both hosts need the same '
+                   'ROS_DOMAIN_ID (required here), --duration, --mode and params; discovery '
+                   'defaults to ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET')
+    g.add_argument('--readers', type=int, default=1, metavar='N',
+                   help='--only plant: publish sample 0 once N sim/ground_truth subscriptions '
+                   "have matched (the control side's recorder, or its monitor with "
+                   "--no-record: 1, the default; 0: do not wait)")
+
+
+def _check_side(opts: argparse.Namespace) -> None:
+    only = getattr(opts, 'only', None)
+    if only is None:
+        return
+    if opts.one_process:
+        msg = f'--one-process runs both sides in one process; it cannot go with --only {only}'
+        raise UsageError(msg)
+    if not 0 <= opts.readers <= 100:
+        msg = f'--readers must be in [0, 100], got {opts.readers}'
+        raise UsageError(msg)
+
+
+def side_specs(specs: list[Any], only: str | None) -> list[Any]:
+    """The processes of one side (all of them for ``None``)."""
+    return specs if only is None else [s for s in specs if s.name in SIDES[only]]
+
+
+def _side_environment() -> str:
+    """``--only``: the two hosts must meet: an explicit ROS_DOMAIN_ID, discovery beyond
+    localhost unless set.  '' or why not."""
+    if not os.environ.get('ROS_DOMAIN_ID'):
+        return ('--only: set ROS_DOMAIN_ID, the same on both hosts (eha run picks a free one '
+                'only when it starts both sides itself)')
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'SUBNET')
+    return ''
+
+
+def _side_text(opts: argparse.Namespace) -> str:
+    only = getattr(opts, 'only', None)
+    if only is None:
+        return f'plant {opts.plant}'
+    peers = os.environ.get('ROS_STATIC_PEERS', '')
+    net = (f'discovery {os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")}'
+           + (f', static peers {peers}' if peers else ''))
+    return (f'only the plant side ({opts.plant})' if only == 'plant' else
+            'only the control side') + f', {net}'
+
+
+def _run_over(plan: RunPlan, monitor: Monitor) -> bool:
+    """The run's end: the sim's summary file, or on the control side the plant's
+    ``/diagnostics`` saying it is done."""
+    if getattr(plan.opts, 'only', None) == 'control':
+        return monitor.diag().get('done') == 'True'
+    return plan.summary_file.exists()
+
+
+def _diag_value(text: str) -> Any:
+    """A ``/diagnostics`` value (a string) back as the JSON value it was."""
+    if text in ('True', 'False'):
+        return text == 'True'
+    if text == 'None':
+        return None
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _plant_summary(plan: RunPlan, monitor: Monitor) -> dict[str, Any]:
+    """The plant's summary: its file, or on the control side its last ``/diagnostics``."""
+    if getattr(plan.opts, 'only', None) == 'control':
+        return {k: _diag_value(v) for k, v in monitor.diag().items()}
+    return _summary(plan.summary_file)
+
+
+def _plant_side_metrics() -> dict[str, Any]:
+    """The plant side knows no reference: no tracking metrics."""
+    return {'rms_e1_m': None, 'max_abs_e1_m': None, 'stable': None, 'samples': None}
+
+
+def _side_figures(plan: RunPlan, monitor: Monitor, summary: dict[str, Any]) -> dict[str, Any]:
+    """What each side adds to the result: which side, the plant's safety counters, and on
+    the control side the controller's ``/diagnostics``."""
+    only = getattr(plan.opts, 'only', None)
+    out: dict[str, Any] = {'side': only or 'both'}
+    for key, value in summary.items():  # the plant's refusals by kind, its commander
+        if key.startswith(('rejected_', 'commander_')):
+            out[key] = value
+    if only == 'control':
+        out['plant_figures_from'] = '/diagnostics' if summary else None
+        out['controller'] = {k: _diag_value(v) for k, v in monitor.diag('eha_controller').items()}
+        out['reference'] = {k: _diag_value(v) for k, v in monitor.diag('eha_reference').items()}
+    return out
 
 
 if __name__ == '__main__':  # pragma: no cover

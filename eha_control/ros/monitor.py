@@ -37,6 +37,8 @@ class Monitor:
         self.node = rclpy.create_node('eha_run_monitor', context=self.context)
         self.lock = threading.Lock()
         self.plant_diag: dict[str, str] = {}  #: the plant's newest /diagnostics values
+        #: every node's newest /diagnostics values, by node (hardware_id)
+        self.node_diag: dict[str, dict[str, str]] = {}
         self.truth: dict[int, tuple[float, float]] = {}  #: stamp -> (x1, mL), unjoined
         self.ctrl: dict[int, tuple[float, float, float]] = {}  #: stamp -> (x1d, u, mL_hat)
         self.rows: list[tuple[int, float, float, float, float, float]] = []
@@ -103,9 +105,11 @@ class Monitor:
 
     def _on_diag(self, msg: Any) -> None:
         for st in msg.status:
-            if st.hardware_id == 'eha_sim':
-                with self.lock:
-                    self.plant_diag = {kv.key: kv.value for kv in st.values}
+            values = {kv.key: kv.value for kv in st.values}
+            with self.lock:
+                self.node_diag[st.hardware_id] = values
+                if st.hardware_id == 'eha_sim':
+                    self.plant_diag = values
 
     def _join(self, stamp: int, x1: float, mL: float, x1d: float, u: float, mL_hat: float
               ) -> None:
@@ -151,10 +155,10 @@ class Monitor:
         except ValueError:
             return 0
 
-    def diag(self) -> dict[str, str]:
-        """The plant's newest ``/diagnostics`` values."""
+    def diag(self, node: str = 'eha_sim') -> dict[str, str]:
+        """A node's newest ``/diagnostics`` values (default: the plant's)."""
         with self.lock:
-            return dict(self.plant_diag)
+            return dict(self.plant_diag if node == 'eha_sim' else self.node_diag.get(node, {}))
 
     def caught_up(self, n: int) -> bool:
         """Series mode: ``n`` samples seen and the newest one joined (else: always)."""
