@@ -604,6 +604,7 @@ def _side_figures(plan: RunPlan, monitor: Monitor, summary: dict[str, Any]) -> d
             out[key] = value
     if only == 'control':
         out['plant_figures_from'] = '/diagnostics' if summary else None
+    if only != 'plant':
         out['controller'] = {k: _diag_value(v) for k, v in monitor.diag('eha_controller').items()}
         out['reference'] = {k: _diag_value(v) for k, v in monitor.diag('eha_reference').items()}
     return out

@@ -67,6 +67,10 @@ SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
     ('max_command_age', 0.02, 'a valve_command answering a sample more than this before '
      'the newest published one is rejected as stale [s] (judged by sample index, not by '
      'another host\'s clock)', 1.0e-4, 10.0),
+    ('session_timeout', 0.0, 'one commander at a time: a valve_command of another controller '
+     'session (header.frame_id) than the one holding the plant is refused until the holder '
+     'has been silent this long (this host\'s receipt clock) [s]; 0.0: command_timeout',
+     0.0, 60.0),
     ('fault_holdoff', 0.5, 'after a driver fault the current stays 0 until no fault was '
      'reported for this long [s]', 0.0, 60.0),
 )

@@ -12,7 +12,8 @@ Per message of samples (``samples_per_message``, M) the node publishes
 ``sim/ground_truth``; ``joint_states`` carries the newest sample at ``joint_states_rate`` for
 the standard tools.  Every ``valve_command`` is admitted or refused (counted), saturated and
 forwarded to the device; the plant takes them from one controller session (``frame_id``) at a
-time, until that one is silent for ``command_timeout`` (``PlantLoop.admit``).  A ``DriverError`` puts the plant in its safe state (0 A, an error
+time, until that one is silent for ``session_timeout`` (default: ``command_timeout``;
+``PlantLoop.admit``).  A ``DriverError`` puts the plant in its safe state (0 A, an error
 log line, an ERROR on ``/diagnostics``) and it keeps trying; it never exits for a device
 fault.  ``SimNode`` is ``PlantNode`` over ``SimDriver``; ``eha_sim.ros.driver_node.DriverNode``
 is the same node over a UDP device.
@@ -104,7 +105,8 @@ class PlantNode(Node):
         n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
         self.timing = PlantTiming(self.dt_ns, batch, delay, n_samples,
                                   max(1, round(x['max_command_age'] * 1e9 / self.dt_ns)),
-                                  session_timeout_ns=int(x['command_timeout'] * 1e9))
+                                  session_timeout_ns=int(
+                                      (x['session_timeout'] or x['command_timeout']) * 1e9))
         self.loop = PlantLoop(self.timing)
         self.device = HorizonBuffer(
             delay, batch, None if self.lockstep else int(x['command_timeout'] * 1e9),
@@ -437,7 +439,7 @@ class PlantNode(Node):
             if horizon == 'foreign_session':
                 self._reject(horizon, f'from session {session!r}: the plant takes commands '
                              f'from {self.loop.session!r} until it is silent for '
-                             'command_timeout')
+                             'session_timeout')
             elif horizon != 'duplicate':  # (a reply to a re-published handshake message)
                 self._reject(horizon, f'answers sample stamp {answered} ns, newest '
                              f'published {self.loop.stamp(self.loop.published)} ns')
@@ -467,11 +469,11 @@ class PlantNode(Node):
         old, new, silent_ns = self.loop.last_change or (None, '', 0)
         if old is None:
             self.get_logger().info(f'commands from controller session {new!r}; other sessions '
-                                   'are refused while it is not silent for command_timeout')
+                                   'are refused while it is not silent for session_timeout')
         else:
             self.get_logger().warning(
                 f'controller session {new!r} takes over from {old!r}, silent for '
-                f'{silent_ns * 1e-6:.1f} ms (> command_timeout)')
+                f'{silent_ns * 1e-6:.1f} ms (> session_timeout)')
 
     # -- reporting ----------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
