@@ -1,7 +1,8 @@
 # eha_joint — the targets here are exactly what the README and CI run.
 #
 #   make demo    set up .venv, run the demo, write its outputs under runs/demo/
-#   make test    set up .venv (and .venv-colcon for test/test_colcon.py), run every test
+#   make test    set up .venv (and .venv-colcon for test/test_colcon.py, faketime for the
+#                clock-offset test), run every test
 #   make test-unit   the pure tier only (no DDS, nothing slow): the edit-test loop, <= 60 s
 #   make bench   measure the loop against its limits (JSON)
 #
@@ -32,7 +33,7 @@ COLCON_PINS := colcon-common-extensions==0.3.0 ros-jazzy-ament-package==0.16.4 '
 
 PIP := -m pip --disable-pip-version-check --no-input install -q
 
-.PHONY: help venv colcon-venv demo test test-unit bench
+.PHONY: help venv colcon-venv test-tools demo test test-unit bench
 
 help:
 	@echo 'make demo   - set up .venv and run the demo (outputs in runs/demo/)'
@@ -76,6 +77,23 @@ $(COLCON_STAMP): Makefile
 		echo "warning: could not install colcon (log: $(COLCON_VENV)/pip.log); test_colcon will be skipped" >&2; \
 	fi
 
+# Soft: the system tools some tests use (Debian packages): libfaketime for
+# test/test_ros_clock_offset.py.  Installed with apt-get when it is missing and we are root;
+# otherwise that test is skipped and says why.
+FAKETIME_LIB := /usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1
+test-tools:
+	@if [ ! -e $(FAKETIME_LIB) ]; then \
+		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+			echo "installing faketime with apt-get ..."; \
+			(DEBIAN_FRONTEND=noninteractive apt-get install -y -qq faketime >/dev/null 2>&1 || \
+			 { apt-get update -qq >/dev/null 2>&1 && \
+			   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq faketime >/dev/null 2>&1; }) || \
+			echo 'warning: could not install faketime; test_ros_clock_offset will be skipped' >&2; \
+		else \
+			echo 'warning: no libfaketime and no apt-get as root; test_ros_clock_offset will be skipped' >&2; \
+		fi; \
+	fi
+
 # The offline reference run (no ROS), then the three nodes in real time at 1 kHz with the
 # recorder; `eha run` writes the bag and its report (metrics.json, figure.png) and prints the paths.
 demo: venv
@@ -87,7 +105,7 @@ demo: venv
 
 # Every test.  EHA_REQUIRE_ROS=1: a test skipped because an import failed (rclpy, rosbags, ...)
 # fails instead (test/conftest.py), so a broken install cannot pass as skips.
-test: venv colcon-venv
+test: venv colcon-venv test-tools
 	EHA_REQUIRE_ROS=1 $(VPY) -m pytest -q test
 
 # The pure tier (markers in pytest.ini): no rclpy/DDS processes, no test over a few seconds.

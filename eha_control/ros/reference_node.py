@@ -81,8 +81,7 @@ class ReferenceNode(Node):
                 self, 'streaming' if self.published else 'waiting for the first sample',
                 {'previews': self.published, 'last_start_sample': self.last_j,
                  'profile': self.values['profile'],
-                 'plant_clock_offset_s': (None if self.plant_clock.offset_ns is None else
-                                          self.plant_clock.offset_ns * 1e-9),
+                 'plant_clock_ahead_s': self._plant_clock_ahead(),
                  'plant_clock_observations': self.plant_clock.observations,
                  'plant_clock_refused': self.plant_clock.refused})),
             clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -160,6 +159,13 @@ class ReferenceNode(Node):
         j = (now - (self.epoch_ns or 0)) // self.dt_ns
         if j > self.last_j:  # the timer sets the cadence
             self.publish_from(j)
+
+    def _plant_clock_ahead(self) -> float | None:
+        """How far the plant's clock is ahead of this node's [s] (less the smallest latency)."""
+        if self.plant_clock.offset_ns is None:
+            return None
+        plant = self.plant_clock.now(time.monotonic_ns())
+        return (plant - self.get_clock().now().nanoseconds) * 1e-9
 
     def _on_sync(self, data: bytes) -> None:
         """``joint_states``: the newest sample's stamp, sent when it was due (plant clock)."""
