@@ -111,8 +111,8 @@ class Side:
     err: str
     wall_s: float
 
-    def get(self, key: str) -> Any:
-        return self.result.get(key)
+    def get(self, key: str, default: Any = None) -> Any:
+        return self.result.get(key, default)
 
 
 @dataclass
@@ -212,7 +212,8 @@ def bag_figures(bag: Path, transient_s: float = 0.1) -> dict[str, Any]:
     applied: set[int] = set()
     gt = [n for n, _ in C.GROUND_TRUTH_SIGNALS].index('x1')
     cs = [n for n, _ in C.CONTROLLER_SIGNALS].index('x1d')
-    for topic, _type, _t, data in open_messages(bag):
+    messages, how = open_messages(bag)
+    for topic, _type, _t, data in messages:
         name = topic.lstrip('/')
         if name == C.JOINT_STATE_SERIES.name:
             series.update(s[0] for s in cdr.read_state_series_cdr(data, 'eha_joint'))
@@ -227,7 +228,7 @@ def bag_figures(bag: Path, transient_s: float = 0.1) -> dict[str, Any]:
     first = min(series) if series else 0
     t0 = first + int(transient_s * 1e9)
     e = [truth[s] - ctrl[s] for s in truth if s in ctrl and s >= t0 and ctrl[s] == ctrl[s]]
-    return {'samples': len(series), 'first_stamp_ns': first,
+    return {'samples': len(series), 'first_stamp_ns': first, 'bag_intact': how['intact'],
             'ground_truth_samples': len(truth), 'controller_state_samples': len(ctrl),
             'applied_current_samples': len(applied), 'joined': len(e),
             'rms_e1_m': math.sqrt(sum(v * v for v in e) / len(e)) if e else None}
