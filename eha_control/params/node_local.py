@@ -82,6 +82,10 @@ SAFETY_PARAMS: tuple[tuple[str, float, str, float, float], ...] = (
     ('max_command_age', 0.02, 'a valve_command answering a sample more than this before '
      'the newest published one is rejected as stale [s] (judged by sample index, not by '
      'another host\'s clock)', 1.0e-4, 10.0),
+    ('session_timeout', 0.0, 'one commander at a time: a valve_command of another controller '
+     'session (header.frame_id) than the one holding the plant is refused until the holder '
+     'has been silent this long (this host\'s receipt clock) [s]; 0.0: command_timeout',
+     0.0, 60.0),
     ('fault_holdoff', 0.5, 'after a driver fault the current stays 0 until no fault was '
      'reported for this long [s]', 0.0, 60.0),
 )
@@ -125,6 +129,10 @@ REFERENCE_EXTRAS = (
           'every sample); every sample stays covered while N <= preview, and the controller '
           'needs delay_comp + lead_s * rate <= preview - N', 0, 1000),
     WAIT_FOR_READERS,
+    Extra('clock_tolerance', 1.0, 'realtime: the first joint_state_series sample (the '
+          'profile\'s t = 0) is refused when its stamp is further than this from this '
+          'node\'s clock [s]; after it the previews follow the plant\'s stamps against this '
+          'host\'s receipt times, whatever the clocks say', 1.0e-3, 1.0e6),
 )
 
 #: how far below the loop's SCHED_FIFO priority ``eha run`` puts the recorder's
