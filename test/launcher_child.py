@@ -40,7 +40,7 @@ def main() -> int | None:
     action = sys.argv[3]
     if action == 'report':
         info = {
-            'argv': sys.argv, 'pid': os.getpid(), 'sid': os.getsid(0), 'pgid': os.getpgid(0),
+            'argv': sys.argv, 'nice': os.nice(0), 'pid': os.getpid(), 'sid': os.getsid(0), 'pgid': os.getpgid(0),
             'pdeathsig': _pdeathsig(),
             'handlers': {s.name: _handler_name(s) for s in (signal.SIGINT, signal.SIGTERM,
                                                              signal.SIGHUP, signal.SIGPIPE)},

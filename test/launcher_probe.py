@@ -38,8 +38,9 @@ from eha_control.cli.launcher import ForkedProcess, Launcher  # noqa: E402
 PARAMS = REPO / 'config' / 'eha.yaml'
 
 
-def child(name: str, *args: str) -> ProcessSpec:
-    return ProcessSpec(name, 'no_such_console_script', 'launcher_child', list(args), ros=False)
+def child(name: str, *args: str, nice: int = 0) -> ProcessSpec:
+    return ProcessSpec(name, 'no_such_console_script', 'launcher_child', list(args), ros=False,
+                       nice=nice)
 
 
 def wait_for(path: Path, text: str, timeout: float = 20.0) -> bool:
@@ -60,12 +61,12 @@ def start(launcher: Launcher, spec: ProcessSpec, log_dir: Path) -> tuple[Any, Pa
 
 def contract(log_dir: Path) -> dict[str, Any]:
     launcher = Launcher(PARAMS)
-    specs = {'report': child('report', 'report', '3'), 'raise': child('raise', 'raise'),
+    specs = {'report': child('report', 'report', '3', nice=3), 'raise': child('raise', 'raise'),
              'sysexit': child('sysexit', 'sysexit', 'bad thing'),
              'killed': child('killed', 'sleep'), 'interrupted': child('interrupted', 'sleep')}
     launcher.warm_up({s.module for s in specs.values()})
     out: dict[str, Any] = {'mode': launcher.mode, 'fallback': launcher.fallback,
-                           'parent_pid': os.getpid()}
+                           'parent_pid': os.getpid(), 'parent_nice': os.nice(0)}
     procs = {n: start(launcher, s, log_dir) for n, s in specs.items()}
     out['forked'] = {n: isinstance(p, ForkedProcess) for n, (p, _) in procs.items()}
     for n in ('killed', 'interrupted'):
@@ -116,11 +117,11 @@ def nodes(log_dir: Path) -> dict[str, Any]:
 
 
 def fallback(log_dir: Path) -> dict[str, Any]:
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {'parent_nice': os.nice(0)}
     os.environ['EHA_RUN_EXEC'] = '1'
     asked = Launcher(PARAMS)
     asked.warm_up(['launcher_child'])
-    p, log = start(asked, child('asked', 'report', '4'), log_dir)
+    p, log = start(asked, child('asked', 'report', '4', nice=2), log_dir)
     out['asked'] = {'mode': asked.mode, 'fallback': asked.fallback, 'code': p.wait(30),
                     'forked': isinstance(p, ForkedProcess), 'log': log.read_text()}
     del os.environ['EHA_RUN_EXEC']

@@ -51,6 +51,7 @@ def test_forked_child_is_set_up_as_exec_would(contract: dict[str, Any]) -> None:
     assert info['blocked'] == []
     assert info['fds'] == [0, 1, 2, 3], info['fds']  # (3: the listing itself)
     assert info['python_threads'] == 1 and info['rclpy_imported']
+    assert info['nice'] == contract['parent_nice'] + 3  # ProcessSpec.nice (the observers')
     assert contract['report_args'] == info['argv']
 
 
@@ -89,6 +90,8 @@ def test_exec_when_asked_or_when_fork_is_unsafe(tmp_path: Path) -> None:
     out = _probe('fallback', tmp_path)
     asked, auto = out['asked'], out['auto']
     assert asked['mode'] == 'exec' and asked['fallback'] is None and not asked['forked']
-    assert asked['code'] == 4 and json.loads(asked['log'].splitlines()[0])['argv'][3] == 'report'
+    asked_info = json.loads(asked['log'].splitlines()[0])
+    assert asked['code'] == 4 and asked_info['argv'][3] == 'report'
+    assert asked_info['nice'] == out['parent_nice'] + 2  # exec applies ProcessSpec.nice too
     assert auto['mode'] == 'exec' and 'thread' in auto['fallback'] and not auto['forked']
     assert auto['code'] == 5

@@ -11,7 +11,8 @@ import pytest
 pytest.importorskip('rclpy')
 
 from eha_control import params as P  # noqa: E402
-from eha_control.cli.bringup import choose_domain_id, process_specs, ros_arg  # noqa: E402
+from eha_control.cli.bringup import (  # noqa: E402
+    RECORDER_NICE, REFERENCE_NICE, choose_domain_id, process_specs, ros_arg)
 from eha_control.core.controller_loop import ReferenceBuffer  # noqa: E402
 from eha_control.core.reference import PaperSine  # noqa: E402
 from eha_control.ros.parameters import descriptor, param_sources  # noqa: E402
@@ -110,6 +111,11 @@ def test_process_specs(tmp_path):
     assert 'eha_controller:K1:=150.0' in cmd and 'eha_controller:use_sim_time:=true' in cmd
     sim = ' '.join(specs[0].ros_args)
     assert 'eha_sim:duration:=2.0' in sim and 'eha_sim:wait_for_subscribers:=1' in sim
+    # the observers yield the CPU to the loop's plant and controller
+    assert [s.nice for s in specs] == [0, 0, REFERENCE_NICE] and REFERENCE_NICE > 0
+    rec = process_specs({}, lockstep=False, duration=1.0, summary_file=tmp_path / 's',
+                        record=tmp_path / 'bag', params_file=tmp_path / 'p.yaml')
+    assert {s.name: s.nice for s in rec}['eha_recorder'] == RECORDER_NICE > REFERENCE_NICE
 
 
 def test_process_specs_one_process_and_priority(tmp_path):
@@ -127,6 +133,7 @@ def test_process_specs_one_process_and_priority(tmp_path):
                              one_process=True, record=tmp_path / 'bag',
                              params_file=tmp_path / 'p.yaml')
     assert [s.name for s in with_rec] == ['eha_composed', 'eha_recorder']
+    assert [s.nice for s in with_rec] == [0, RECORDER_NICE]
     with pytest.raises(ValueError, match='one_process needs the simulated plant'):
         process_specs({}, lockstep=False, duration=1.0, summary_file=tmp_path / 's',
                       one_process=True, plant='emulator')

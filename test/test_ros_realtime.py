@@ -10,6 +10,8 @@ same run (``realtime_util``), and only when the machine left the loop the cores 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -59,3 +61,30 @@ def test_realtime_run_tracks(tmp_path, domain):
     assert m['samples_uncovered'] <= allowed * planned, (m['samples_uncovered'], allowed, probe)
     assert m['rms_e1_m'] < 50e-6, m  # 10x the offline run: tracks
     assert m['rtt_p50_s'] < 0.004  # inside the 4-sample deadline, mostly
+
+
+def test_observations_go_in_fewer_larger_messages(tmp_path, domain):
+    """Realtime, recorded: the loop's own topics carry M = 5 samples per message, the
+    observation topics ``observation_samples`` = 20 (the last one partial), and the bag
+    still holds every sample of every series topic."""
+    from eha_control.bag.run_data import load_run
+
+    bag = tmp_path / 'bag'
+    r = subprocess.run([sys.executable, '-m', 'eha_control.cli.main', 'run', '--mode',
+                        'realtime', '--duration', '1.5', '--json', '--bag', str(bag)],
+                       env=ros_env(domain), cwd=REPO, capture_output=True, text=True,
+                       timeout=150)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout)
+    assert m['status'] == 'complete' and m['bag_complete'] is True, m['missing_by_topic']
+    series = load_run(bag).facts['series']
+    n = m['samples_published']
+    assert n == 1501
+    for name in ('joint_state_series', 'applied_current', 'controller_state',
+                 'sim/ground_truth'):
+        assert series[name]['present'] == n and series[name]['missing'] == 0, (name, series)
+    assert series['joint_state_series']['messages'] == -(-n // 5)
+    for name in ('applied_current', 'sim/ground_truth'):  # the plant's: whole messages of 20
+        assert series[name]['messages'] == -(-n // 20), (name, series[name])
+    # the controller's: 20 per message while the series flow, a partial one at each pause
+    assert -(-n // 20) <= series['controller_state']['messages'] < n // 10

@@ -349,13 +349,18 @@ def _probe_main(argv: list[str]) -> int:
         n_target = round(opts.duration * rate)
         sent: dict[int, int] = {}
         rtts: list[int] = []
+        #: receipt times of the replies: a gap longer than the loop's command_timeout is
+        #: what trips the plant's watchdog (its newest horizon ages out before the next)
+        replies: list[int] = []
         st = {'k': 0, 'started': False, 'c0': 0.0, 'w0': 0, 'w1': 0, 'since': None}
 
         def on_pong(m: Any) -> None:
             k = int(seq(m))
             t = sent.pop(k, None)
             if t is not None:
-                rtts.append(mono() - t)
+                now = mono()
+                rtts.append(now - t)
+                replies.append(now)
 
         def tick() -> None:
             if not st['started']:
@@ -406,6 +411,13 @@ def _probe_main(argv: list[str]) -> int:
             out['returned'] = len(rtts)
             p = _percentiles_us(rtts)
             out['rtt_p50_us'], out['rtt_p99_us'] = p['p50'], p['p99']
+            out['rtt_max_us'] = max(rtts) * 1e-3 if rtts else None
+            gaps = [b - a for a, b in zip(replies, replies[1:])]
+            out['reply_gap_max_us'] = max(gaps) * 1e-3 if gaps else None
+            # reply gaps longer than these (the default loop's plant trips its watchdog when
+            # no command arrives for command_timeout = 10 ms: docs/performance.md)
+            out['reply_gaps_over_ms'] = {str(ms): sum(g > ms * 1_000_000 for g in gaps)
+                                         for ms in (7, 10, 15)}
         ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
@@ -463,6 +475,9 @@ def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, An
         'rate_hz': _r(a.get('rate_hz')),
         'rtt_p50_us': _r(a.get('rtt_p50_us'), 1),
         'rtt_p99_us': _r(a.get('rtt_p99_us'), 1),
+        'rtt_max_us': _r(a.get('rtt_max_us'), 1),
+        'reply_gap_max_us': _r(a.get('reply_gap_max_us'), 1),
+        'reply_gaps_over_ms': a.get('reply_gaps_over_ms'),
         'returned': a.get('returned'),
         'sent': a.get('sent'),
         'cpu_percent': {'ping': _r(cpu[0], 1), 'pong': _r(cpu[1], 1)},
@@ -471,7 +486,13 @@ def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, An
     }
 
 
-def measure_executors(duration: float) -> dict[str, Any]:
+def measure_executors(duration: float, batch_duration: float | None = None
+                       ) -> dict[str, Any]:
+    """The bare rclpy ping/pong per executor (``duration`` each) and, for
+    ``batch_duration`` (default ``duration``), at the default loop's message rate: the floor
+    the realtime phases are judged against (its ``reply_gaps_over_ms`` beside their
+    ``watchdog_trips``)."""
+    batch_duration = duration if batch_duration is None else batch_duration
     out: dict[str, Any] = {}
     for kind in _EXECUTORS:
         _err(f'executor probe: {kind}, {duration:g} s at 1 kHz')
@@ -479,9 +500,9 @@ def measure_executors(duration: float) -> dict[str, Any]:
     from eha_control import params as P
 
     m = P.load_params(P.config_path('eha.yaml'))['eha_sim']['samples_per_message']
-    _err(f'executor probe: events, {duration:g} s of {m}-sample JointTrajectory messages at '
-         f'{1000 // m} Hz (the floor of the default loop\'s message rate)')
-    out['events_batch'] = measure_executor('events', duration, batch=m)
+    _err(f'executor probe: events, {batch_duration:g} s of {m}-sample JointTrajectory messages '
+         f'at {1000 // m} Hz (the floor of the default loop\'s message rate)')
+    out['events_batch'] = measure_executor('events', batch_duration, batch=m)
     s, e = out['single'].get('cpu_percent_total'), out['events'].get('cpu_percent_total')
     out['cpu_ratio_single_over_events'] = _r(s / e, 2) if s and e else None
     rs, re_ = out['single'].get('rate_hz'), out['events'].get('rate_hz')
@@ -848,7 +869,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  'limits (realtime, lockstep, pure steps, executors); one JSON')
     ap.add_argument('--duration', type=float, default=10.0, metavar='S',
                     help='length of each realtime phase [s] (default 10); lockstep runs the '
-                    'same simulated time, the executor probe min(S, 2)')
+                    'same simulated time, the executor probes min(S, 2) (the floor at the '
+                    "default's message rate: S)")
     ap.add_argument('--stress-duration', type=float, default=30.0, metavar='S',
                     help='length of the default_stress phase [s] (default 30)')
     ap.add_argument('--runs', type=int, default=1, metavar='N',
@@ -875,7 +897,7 @@ def _one_run(opts: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         _err(f'pure: controller step, plant step, offline 2 s ({PURE_PROCESSES} processes)')
         r.update(measure_pure_processes())
     if 'executors' not in skip:
-        r['executors'] = measure_executors(min(opts.duration, 2.0))
+        r['executors'] = measure_executors(min(opts.duration, 2.0), opts.duration)
     quota = cpu_quota_cores()
     scale = (os.cpu_count() or 1) / quota if quota else 1.0
     for name, phase in REALTIME_PHASES.items():

@@ -44,6 +44,22 @@ COMPOSED_PROCESS = 'eha_composed'
 _STOP_SIGNALS = ((signal.SIGINT, 10.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0))
 
 
+#: the reference's niceness: its previews reach 32 samples ahead, it can wait a few ms
+REFERENCE_NICE = 5
+#: the recorder's: the writers' history holds 5 s of what it has not taken yet
+RECORDER_NICE = 10
+
+
+def start_nice(nice: int) -> None:
+    """In a new node process before its first thread: add ``nice`` to its niceness (an
+    unprivileged process may always raise it)."""
+    if nice:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+
+
 @dataclass
 class ProcessSpec:
     """One process of the bring-up."""
@@ -54,6 +70,10 @@ class ProcessSpec:
     ros_args: list[str] = field(default_factory=list)  #: after ``--params-file FILE``
     subscribes_ground_truth: bool = False  #: the sim waits for it before sample 0
     ros: bool = True  #: False: not a ROS node (the emulator): ``--params FILE`` + ros_args
+    #: niceness the process starts with (every thread it creates inherits it): the observers
+    #: (reference, recorder) yield the CPU to the loop's plant and controller when they
+    #: contend for it (docs/performance.md, "Scheduling")
+    nice: int = 0
 
     def head(self) -> list[str]:
         """The executable: the console script installed with this interpreter (else the one
@@ -139,7 +159,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     specs = [
         plant_spec,
         ProcessSpec('eha_controller', 'eha_controller_node', 'eha_control.ros.controller_node'),
-        ProcessSpec('eha_reference', 'eha_reference_node', 'eha_control.ros.reference_node'),
+        ProcessSpec('eha_reference', 'eha_reference_node', 'eha_control.ros.reference_node',
+                    nice=REFERENCE_NICE),
     ]
     watchers = monitors + sum(s.subscribes_ground_truth for s in specs)
     for s in specs:
@@ -164,7 +185,7 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
                                                            expect_samples, realtime_priority),
                                   *ros_arg(recording.RECORDER_NODE, 'defer_ground_truth',
                                            False)],
-                                 subscribes_ground_truth=True))
+                                 subscribes_ground_truth=True, nice=RECORDER_NICE))
         watchers += 1
     # --- end eha_recorder
     sim = specs[0]

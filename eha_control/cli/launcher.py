@@ -288,10 +288,18 @@ class Launcher:
             if reason is None:
                 return self._fork(spec, main, out)
             self.fallback = reason
+        from eha_control.cli.bringup import start_nice
+
+        nice = getattr(spec, 'nice', 0)
+
+        def before_exec() -> None:
+            die_with_parent()
+            start_nice(nice)
+
         return subprocess.Popen(
             spec.command(self.params_file), stdout=out,
             stderr=subprocess.STDOUT if out is not None else None, start_new_session=True,
-            preexec_fn=die_with_parent)
+            preexec_fn=before_exec)
 
     def _fork(self, spec: Any, main: Any, out: IO[bytes] | None) -> ForkedProcess:
         argv = [spec.argv0(), *spec.arguments(self.params_file)]
@@ -306,8 +314,11 @@ class Launcher:
         sigsets = [ctypes.create_string_buffer(1024) for _ in ust]
         for (before, _p, _c), ss in zip(ust, sigsets):
             before(ss)
+        nice = getattr(spec, 'nice', 0)
         pid = os.fork()
         if pid == 0:  # the child: never returns
+            if nice:
+                os.nice(nice)  # (before the node's first thread: every thread inherits it)
             _child(main, argv, out_fd, parent, ust, sigsets)
         for (_b, after_parent, _c), ss in reversed(list(zip(ust, sigsets))):
             after_parent(ss)

@@ -15,7 +15,8 @@ from typing import Any
 
 
 __all__ = ['CONTROLLER_EXTRAS', 'DEVICE_SAFETY', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL',
-           'PLANT_EXTRAS', 'REALTIME_PRIORITY', 'RECORDER_EXTRAS', 'RECORDER_PRIORITY_BELOW',
+           'OBSERVATION_SAMPLES', 'PLANT_EXTRAS', 'REALTIME_PRIORITY', 'RECORDER_EXTRAS',
+           'RECORDER_PRIORITY_BELOW',
            'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS', 'WAIT_FOR_READERS',
            'recorder_priority']
 
@@ -51,6 +52,16 @@ WAIT_FOR_READERS = Extra(
     "time.  -1: off (the plant waits for one joint_state_series reader and the controller's "
     'valve_command writer, then 0.3 s)', -1, 100)
 
+#: node-local on the plant and the controller: how many samples an observation message holds
+OBSERVATION_SAMPLES = Extra(
+    'observation_samples', 20, 'realtime: samples per message of the observation topics this '
+    'node writes (the plant: applied_current, sim/ground_truth; the controller: '
+    'controller_state), rounded up to whole loop messages (samples_per_message); every sample '
+    'still reaches them, in fewer, larger messages: each message a node writes costs it and '
+    'every reader CPU, and these topics are off the loop\'s path.  A partial message goes out '
+    'when the run ends or its series pause.  0: one per loop message (as lockstep always '
+    'does)', 0, 1000)
+
 #: the run's length and reporting (set by ``eha run`` itself)
 SIM_RUN_EXTRAS = (
     Extra('duration', 0.0, 'run length [s]; the sim stops after round(duration*rate)+1 samples '
@@ -63,6 +74,7 @@ SIM_RUN_EXTRAS = (
           'robot_state_publisher, PlotJuggler) at this rate [Hz], rounded to whole messages '
           'of samples (0: never)', 0.0, 1000.0),
     WAIT_FOR_READERS,
+    OBSERVATION_SAMPLES,
 )
 #: node parameters of the safety layer: (name, default, description, lo, hi); the plant
 #: nodes declare them (``eha_sim.ros.sim_node.EXTRAS``), the README ("Bring up your own actuator") explains them
@@ -121,6 +133,7 @@ CONTROLLER_EXTRAS = (
           'the run from its first command (the sim waits likewise for sim/ground_truth)',
           0, 100),
     WAIT_FOR_READERS,
+    OBSERVATION_SAMPLES,
     REALTIME_PRIORITY,
 )
 

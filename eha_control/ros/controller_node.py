@@ -43,6 +43,11 @@ SECTION = 'eha_controller'
 EXTRAS = CONTROLLER_EXTRAS  #: node-local parameters (eha_control.params.node_local)
 
 
+#: realtime: the waiting controller_state rows go out once joint_state_series has been quiet
+#: this long (the run's end, or a stall: the observers are not kept waiting) [ns]
+_STATE_FLUSH_NS = 15_000_000
+
+
 class ControllerNode(Node):
     """The controller on the contract (see the module doc)."""
 
@@ -91,6 +96,9 @@ class ControllerNode(Node):
                              self.create_timer(0.01, self._check_states, clock=steady))
         self._cmd_w = cdr.HorizonWriter(self.joint, self.session)
         self._sig_w = cdr.SignalSeriesWriter(contract.CONTROLLER_SIGNALS)
+        #: samples per controller_state message (0: one per loop message; lockstep always)
+        self._obs_samples = 0 if self.lockstep else int(self.extra['observation_samples'])
+        self._state_rows: list[Any] = []  #: controller_state rows waiting for their message
         self._wait_subs = int(self.extra['wait_for_subscribers'])
         #: start-up handshake (wait_for_readers >= 0): joint_state_series is subscribed only
         #: once valve_command and controller_state have their readers (the plant waits for
@@ -177,10 +185,15 @@ class ControllerNode(Node):
                                  max_age_ns=self.tolerance_ns, future_ns=self.tolerance_ns)
 
     def _check_states(self) -> None:
-        """Realtime, steady clock: no valid message for ``state_timeout`` -> report it lost."""
-        if self._rx_ns is None or self.state_lost:
+        """Realtime, steady clock: no valid message for ``state_timeout`` -> report it lost;
+        the controller_state rows waiting go out once the series pause (a run's end)."""
+        if self._rx_ns is None:
             return
         gap = time.monotonic_ns() - self._rx_ns
+        if self._state_rows and gap > _STATE_FLUSH_NS:
+            self._publish_state()
+        if self.state_lost:
+            return
         if gap > self.state_timeout_ns:
             self.state_lost = True
             self.state_losses += 1
@@ -251,14 +264,34 @@ class ControllerNode(Node):
                     [t - c.answered_ns for t, _u in c.currents]))
             if c.repeat or not c.state_rows:
                 continue
-            stamp = c.state_rows[0][0]
-            values: list[float] = []
-            for row in c.state_rows:
-                values += row[1:]
-            self.pub_state.publish(self._sig_w.pack(
-                stamp, values, [row[0] - stamp for row in c.state_rows]))
+            if not self._obs_samples:
+                self._publish_state(c.state_rows)
+                continue
+            self._state_rows += c.state_rows
+            if len(self._state_rows) >= self._obs_samples:
+                self._publish_state()
         if commands and self.throttle('waiting') and self.loop.waiting:
             self.get_logger().info(f'{len(self.loop.waiting)} messages wait for the reference')
+
+
+    def _publish_state(self, rows: list[Any] | None = None) -> None:
+        """One ``controller_state`` message of ``rows`` (None: those waiting)."""
+        if rows is None:
+            rows, self._state_rows = self._state_rows, []
+        if not rows:
+            return
+        stamp = rows[0][0]
+        values: list[float] = []
+        for row in rows:
+            values += row[1:]
+        self.pub_state.publish(self._sig_w.pack(stamp, values, [row[0] - stamp for row in rows]))
+
+    def close(self) -> None:
+        """At exit: the controller_state rows still waiting."""
+        try:
+            self._publish_state()
+        except Exception as exc:  # noqa: BLE001 - at exit (context gone): report, go on
+            self.get_logger().warning(f'last controller_state message not sent: {exc!r}')
 
 
 def main(args: list[str] | None = None) -> int:

@@ -128,6 +128,11 @@ class PlantNode(Node):
         #: every how many messages joint_states carries the newest sample (0: never)
         self._joint_states_every = (max(1, round(v['rate_hz'] / batch / rate)) if rate > 0
                                     else 0)
+        obs = x['observation_samples']
+        #: samples per applied_current / sim/ground_truth message (0: one per loop message)
+        self._obs_samples = (0 if self.lockstep or obs <= batch
+                             else -(-obs // batch) * batch)
+        self._obs_rows: list[Reading] = []  #: observation samples waiting for their message
         self.started = False
         self.driver_open = False
         self.handshake = self.lockstep
@@ -432,15 +437,13 @@ class PlantNode(Node):
             t = self._clock_msg.clock
             t.sec, t.nanosec = divmod(newest, 1_000_000_000)
             self._set_clock(self._clock_msg)
-        applied = []
-        for r in rows:
-            applied += (r.applied, float(r.source))
-        self.pub_applied.publish(self._applied_w.pack(stamp, applied, offsets))
-        if rows[0].truth is not None:
-            truth = []
-            for r in rows:
-                truth += r.truth
-            self.pub_truth.publish(self._truth_w.pack(stamp, truth, offsets))
+        if not again:
+            if self._obs_samples:
+                self._obs_rows += rows
+                if len(self._obs_rows) >= self._obs_samples or loop.done:
+                    self._publish_observations()
+            else:
+                self._publish_observations(rows)
         every = self._joint_states_every
         if every and loop.messages % every == 0:
             r = rows[-1]
@@ -451,6 +454,27 @@ class PlantNode(Node):
             r = rows[-1]
             self.get_logger().warning(f'{flags.replace("_", " ")}: current refused at x1 = '
                                       f'{r.x1:.6g} m, x2 = {r.x2:.6g} m/s')
+
+    def _publish_observations(self, rows: list[Reading] | None = None) -> None:
+        """``applied_current`` and ``sim/ground_truth`` for ``rows`` (None: the samples
+        waiting, see ``observation_samples``)."""
+        if rows is None:
+            rows, self._obs_rows = self._obs_rows, []
+        if not rows:
+            return
+        dt = self.dt_ns
+        k0 = rows[0].k
+        stamp = self.loop.stamp(k0)
+        offsets = [(r.k - k0) * dt for r in rows]
+        applied = []
+        for r in rows:
+            applied += (r.applied, float(r.source))
+        self.pub_applied.publish(self._applied_w.pack(stamp, applied, offsets))
+        if rows[0].truth is not None:
+            truth = []
+            for r in rows:
+                truth += r.truth
+            self.pub_truth.publish(self._truth_w.pack(stamp, truth, offsets))
 
     def _advance_lockstep(self) -> None:
         """Lockstep: integrate as far as the commands that have arrived allow."""
@@ -578,6 +602,7 @@ class PlantNode(Node):
         os.replace(tmp, path)
 
     def _finish(self) -> None:
+        self._publish_observations()  # the last, partial observation message
         self._cpu_end, self._end_ns = time.process_time(), time.monotonic_ns()
         s = self.summary()
         counts = ', '.join(f'{s.get(f"samples_{n}", 0)} {n}' for n in SOURCES)
@@ -616,6 +641,10 @@ class PlantNode(Node):
         writer's next heartbeat, or by going away), the device safe and closed."""
         if self.started and not self._summary_written:
             self._write_summary()
+        try:
+            self._publish_observations()  # stopped early: the samples still waiting
+        except Exception as exc:  # noqa: BLE001 - at exit (context gone): report, go on
+            self.get_logger().warning(f'last observation message not sent: {exc!r}')
         from rclpy.duration import Duration
 
         end = time.monotonic() + _ACK_WAIT_S
