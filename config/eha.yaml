@@ -14,7 +14,11 @@
 #   * the valve-flow gain theta (plant gamma kv sqrt(Ps - sgn(u) x3) over the model's)
 #     estimated on line (flow_adapt: true, eha_control/flow_adapt.py) and divided out of the
 #     current: with the plant's gamma x0.8 / x1.2 or Ps = 7 MPa the 20 % flow error would
-#     otherwise be a 20 % velocity error, 0.5-0.8 mm RMS through the 20 rad/s position loop.
+#     otherwise be a 20 % velocity error, 0.5-0.8 mm RMS through the 20 rad/s position loop,
+#   * no resonance band (issue 14): theta from the position increment (exact over the hold
+#     interval, so a plant mode near 1 kHz cannot bias it), the observer's pressure corrected
+#     for the hold-interval ringing, and a 600 rad/s low-pass on the state feedback so that
+#     it cannot undamp the aliased mode of a plant whose stiffness is off the model's.
 # `eha check config/eha.yaml --rate 1000 --delay 1` verifies the sampled loop.
 /**:
   ros__parameters:
@@ -80,6 +84,9 @@ eha_controller:
     flow_adapt_rate: 1.0     # 1/s, least-squares forgetting while moving
     flow_adapt_filter: 20.0  # rad/s, regression filter 1/(s + lambda)
     flow_adapt_leak: 0.1     # 1/s, leakage to theta = 1 when standing still
+    flow_adapt_regression: position  # issue 14: exact position-increment regression
+    observer_hold_correction: true   # issue 14: observer fed x3 - kappa x1d'' (hold ringing)
+    feedback_filter: 600.0           # rad/s, issue 14: low-pass on K (x - xd)
 
 eha_reference:
   ros__parameters:

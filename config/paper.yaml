@@ -73,6 +73,9 @@ eha_controller:
     flow_adapt_rate: 1.0
     flow_adapt_filter: 20.0
     flow_adapt_leak: 0.1
+    flow_adapt_regression: velocity   # issue 14's terms: off (the paper has none)
+    observer_hold_correction: false
+    feedback_filter: 0.0
     dob_bandwidth: 300.0  # baselines (eha compare) only
     pid_bandwidth: 100.0
     pid_zeta: 0.7

@@ -142,9 +142,13 @@ def test_check_linearises_the_estimator_too() -> None:
     assert spectral_radius(closed_loop_jacobian(on, 1, {'gamma': 0.8})) < 1.0
 
 
-def test_estimator_state_round_trips() -> None:
-    ctrl = Controller(controller_config(params()['eha_controller']))
+@pytest.mark.parametrize('regression', ['velocity', 'position'])
+def test_estimator_state_round_trips(regression: str) -> None:
+    ctrl = Controller(controller_config(
+        params(f'eha_controller.flow_adapt_regression={regression}')['eha_controller']))
     state = [0.9, 0.01, 1.0e7, 1.2e7, 5.0, 0.1, 7.0, 0.05, 2.0e5, 0.003]
+    if regression == 'position':  # issue 14: x1 of the previous sample, and psi
+        state = [0.9, 0.01, 1.0e7, 1.2e7, 5.0, 0.1, 7.0, 0.004, 2.0e5, 0.003, 0.5]
     ctrl.estimator_state = state
     assert list(ctrl.estimator_state) == pytest.approx(state)
     assert ctrl.theta_hat == pytest.approx(0.9)

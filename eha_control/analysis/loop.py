@@ -92,20 +92,26 @@ class ScalarPlant:
 
 def run_loop(plant: PlantSide, ctrl: Controller, reference: Reference, timing: LoopTiming,
              n: int, areas: tuple[Any, float],
-             record: Callable[[int, tuple[Any, Any, Any], Any, int], None]) -> int:
+             record: Callable[[int, tuple[Any, Any, Any], Any, int], None],
+             device: HorizonBuffer | None = None) -> int:
     """Run ``n`` samples; ``record(k, y, u, source)`` sees each one (the measured state the
     controller got, the current applied over [t_k, t_k+1) and its ``HorizonBuffer`` source)
     before the plant moves on.  ``areas`` = (plant A, model A): the measured pressure reaches
     the controller as the force the plant's sensor reports (``joint_states`` effort), read
-    with the model's area.  Returns the samples run."""
+    with the model's area.  ``device``: the device's buffer, holding horizons already (``eha
+    check``'s map starts mid-run); default an empty one.  Returns the samples run."""
     a_plant, a_model = areas
     batch, delay, horizon = timing.batch, timing.delay, timing.horizon
-    device = HorizonBuffer(delay, batch, zero=ctrl.backend.full(ctrl.n, 0.0))
+    if device is None:
+        device = HorizonBuffer(delay, batch, zero=ctrl.backend.full(ctrl.n, 0.0))
     sample = reference.sample
+    # observer_hold_correction: the reference acceleration at each sample's own time, the
+    # point the controller node takes from its reference buffer (the same float k dt)
+    accel, dt = ctrl.hold_kappa != 0.0, ctrl.dt
     for k in range(n):
         y1, y2, y3 = plant.measure()
         y3 = (a_plant * y3) / a_model  # force_from_pressure, then pressure_from_force
-        ctrl.observe(y1, y2, y3)
+        ctrl.observe(y1, y2, y3, accel=sample(k * dt)[2] if accel else None)
         if (k + 1) % batch == 0:  # the newest sample of a message: the controller answers
             currents = ctrl.plan([sample(t) for t in ctrl.ref_times(horizon)])
             device.receive(k, k + delay, currents, 0)

@@ -89,7 +89,8 @@ class SampledController(Protocol):
     dt: float
     mL_hat: float
 
-    def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample) -> float: ...
+    def step(self, t: float, y1: float, y2: float, y3: float, ref: RefSample,
+             accel: float | None = None) -> float: ...
 
     def ref_time(self, t: float) -> float: ...
 
@@ -145,9 +146,10 @@ class DOBController(Controller):
         self.d_hat = 0.0
         self.mL_hat = math.nan
 
-    def observe(self, y1: float, y2: float, y3: float) -> None:
+    def observe(self, y1: float, y2: float, y3: float, k: int | None = None,
+                accel: float | None = None) -> None:
         """One measured sample: the disturbance observer."""
-        super().observe(y1, y2, y3)
+        super().observe(y1, y2, y3, k, accel)
         self.d_hat = self.dob.update(y1, y2, y3)
 
     def load_models(self) -> tuple[float, float, float, float]:
@@ -231,7 +233,8 @@ class PIDController(Controller):
 
     def __init__(self, cfg: ControllerConfig, bandwidth: float, zeta: float) -> None:
         self.gains = pid_gains(cfg.model, bandwidth, zeta, cfg.dt)
-        super().__init__(replace(cfg, observer=False, flow_adapt=False, sign_mode='previous'))
+        super().__init__(replace(cfg, observer=False, flow_adapt=False, sign_mode='previous',
+                                 feedback_filter=0.0))
         self._law = pid_law(cfg.model, self.gains)
 
     def reset(self) -> None:

@@ -21,27 +21,45 @@
   sample index: it is the commands in flight of the next horizon's prediction, and the
   command each measured interval ran with for the flow estimator.
 
+Issue 14 (no resonance band), three terms, each switchable (``eha_control.params``):
+
+* ``flow_adapt_regression: position``: theta is estimated from the position increment
+  (``flow_adapt.PositionFlowEstimator``: exact over the hold interval, so the aliased hydraulic
+  mode cannot bias it);
+* ``observer_hold_correction``: the observer is fed the pressure sample less the offset
+  kappa x1d''(t_k) that the ringing of the zero-order-hold steps puts into it
+  (``observer.hold_correction_gain``); ``observe`` takes x1d''(t_k) from its caller;
+* ``feedback_filter``: the discrete design's state feedback K (x - xd) goes through a
+  first-order low-pass (``laws.discrete_law``'s ``filter_gain``).  Its state is indexed by
+  planned sample like the plan itself: along a horizon it advances sample by sample with the
+  predicted states, and a horizon starting at sample j starts from the state the previous
+  horizon planned for j - 1 (that horizon's current is what the plant ran with up to j - 1),
+  or, when none planned j - 1 (after lost messages), from the newest state planned (held).
+
 The same class runs one loop on floats (the nodes, ``eha sim``) or N loops on NumPy arrays
 (``backend=VECTOR``, ``eha robust``): every piece of arithmetic is a ``@kernel``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from eha_control.core.backend import SCALAR, Backend, isfinite, kernel, sel
-from eha_control.core.flow_adapt import STATE_EPS, FlowGainEstimator
+from eha_control.core.flow_adapt import FlowGainEstimator, PositionFlowEstimator
 from eha_control.core.laws import (CascadeGains, cascade_law, discrete_law, discrete_poles,
                                    place_discrete, sigma_from_gains, sigma_from_poles, sigma_law,
                                    zoh_model)
 from eha_control.core.model import EHAParams, ETDIntegrator
-from eha_control.core.observer import LoadObserver, ObserverGains
+from eha_control.core.observer import LoadObserver, ObserverGains, hold_correction_gain
 
 __all__ = ['Controller', 'ControllerConfig', 'LawOutput', 'RefSample']
 
 RefSample = tuple[float, float, float, float]
+#: ``eha check``'s perturbation of the feedback filter's state [Pa/s]
+FILTER_EPS = 1.0e3
 
 
 class LawOutput(NamedTuple):
@@ -54,6 +72,8 @@ class LawOutput(NamedTuple):
     e3: Any  #: pressure error [Pa]
     x3_star: Any  #: desired load pressure [Pa]
     tau_hat: Any  #: estimated load force at the state [N]
+    #: ``feedback_filter``: the low-pass state of K (x - xd) at the sample [Pa/s] (else None)
+    feedback: Any = None
 
 
 @dataclass(frozen=True)
@@ -83,6 +103,14 @@ class ControllerConfig:
     flow_adapt_rate: float = 1.0  #: forgetting rate of the least squares when excited [1/s]
     flow_adapt_filter: float = 20.0  #: regression filter lambda [rad/s]
     flow_adapt_leak: float = 0.1  #: leakage of theta_hat to 1 without excitation [1/s]
+    #: issue 14: 'velocity' (trapezoid of the sampled x2, ``FlowGainEstimator``) or 'position'
+    #: (the exact position-increment regression, ``PositionFlowEstimator``)
+    flow_adapt_regression: str = 'velocity'
+    #: issue 14: feed the observer x3 - kappa x1d'' (``observer.hold_correction_gain``)
+    observer_hold_correction: bool = False
+    #: issue 14, discrete design: first-order low-pass [rad/s] on the state feedback K (x - xd)
+    #: (0: off), so that the feedback is blind to the aliased hydraulic mode above it
+    feedback_filter: float = 0.0
 
     @property
     def dt(self) -> float:
@@ -96,6 +124,13 @@ class ControllerConfig:
             return sigma_from_poles(self.pole_real, self.pole_wn, self.pole_zeta)
         return sigma_from_gains(self.gains)
 
+    @property
+    def filter_gain(self) -> float:
+        """e^{-w T} of ``feedback_filter`` w; 0.0 when off or not the discrete design."""
+        if self.design == 'discrete' and self.feedback_filter > 0.0:
+            return math.exp(-self.feedback_filter * self.dt)
+        return 0.0
+
     def discrete_gain(self) -> tuple[float, float, float]:
         """The discrete design's state-feedback gain K (q_fb = -K (x - xd))."""
         phi, gam = zoh_model(self.model, self.dt)
@@ -108,7 +143,8 @@ class ControllerConfig:
 def build_law(cfg: ControllerConfig, backend: Backend = SCALAR) -> Callable[..., Any]:
     """The configured design's law kernel (``eha_control.core.laws``) for ``backend``."""
     if cfg.design == 'discrete':
-        return discrete_law.build(backend, cfg.model, cfg.discrete_gain(), cfg.dt)
+        return discrete_law.build(backend, cfg.model, cfg.discrete_gain(), cfg.dt,
+                                  cfg.filter_gain)
     if cfg.design == 'poles':
         return sigma_law.build(backend, cfg.model, cfg.sigma)
     if cfg.design == 'cascade':
@@ -118,8 +154,21 @@ def build_law(cfg: ControllerConfig, backend: Backend = SCALAR) -> Callable[...,
 
 
 @kernel
-def exact_sign(law: Callable[..., Any]) -> Callable[..., Any]:
-    """``law`` with sgn(u) taken from its bracket (the denominator of (11) is positive)."""
+def exact_sign(law: Callable[..., Any], filtered: bool = False) -> Callable[..., Any]:
+    """``law`` with sgn(u) taken from its bracket (the denominator of (11) is positive);
+    ``filtered``: a law with the feedback filter's state (``discrete_law``'s
+    ``filter_gain``), whose bracket is the filtered one."""
+
+    if filtered:
+        def law_exact_filtered(x1: Any, x2: Any, x3: Any, r0: float, r1: float, r2: float,
+                               r3: float, bias: Any, amp: Any, _sign_u: Any, fbf: Any
+                               ) -> tuple[Any, ...]:
+            plus = law(x1, x2, x3, r0, r1, r2, r3, bias, amp, 1.0, fbf)
+            minus = law(x1, x2, x3, r0, r1, r2, r3, bias, amp, -1.0, fbf)
+            neg = plus[1] < 0.0
+            return tuple(sel(neg, m, p) for m, p in zip(minus, plus))
+
+        return law_exact_filtered
 
     def law_exact(x1: Any, x2: Any, x3: Any, r0: float, r1: float, r2: float, r3: float,
                   bias: Any, amp: Any, _sign_u: Any) -> tuple[Any, ...]:
@@ -157,10 +206,10 @@ def sign_of() -> Callable[..., Any]:
 class Controller:
     """One sampled controller (or ``n`` of them on arrays, ``backend=VECTOR``).
 
-    Per measured sample, in order: ``observe(y1, y2, y3)``; after the newest sample of a
-    message, ``plan(refs)`` with the reference at ``ref_times()``: the currents [A] for the
-    ``len(refs)`` samples from ``first_planned()`` on.  ``step(t, y1, y2, y3, ref)`` is both
-    for one sample and a one-sample horizon.
+    Per measured sample, in order: ``observe(y1, y2, y3, accel=x1d''(t_k))``; after the newest
+    sample of a message, ``plan(refs)`` with the reference at ``ref_times()``: the currents [A]
+    for the ``len(refs)`` samples from ``first_planned()`` on.  ``step(t, y1, y2, y3, ref)`` is
+    both for one sample and a one-sample horizon.
     """
 
     def __init__(self, cfg: ControllerConfig, backend: Backend = SCALAR,
@@ -174,16 +223,27 @@ class Controller:
         self.observer = LoadObserver(cfg.model, cfg.observer_gains, self.backend.full(self.n, cfg.mL_init),
                                      cfg.dt, backend)
         law = build_law(cfg, backend)
-        self._law = exact_sign.build(backend, law) if cfg.sign_mode == 'numerator' else law
+        #: feedback_filter's e^{-w T} (0.0: no filter, the law has no filter state)
+        self._filter = cfg.filter_gain
+        self._law = (exact_sign.build(backend, law, bool(self._filter))
+                     if cfg.sign_mode == 'numerator' else law)
         self._finish = limit_current.build(backend, cfg.i_max)
         self._sign_of = sign_of.build(backend)
         #: the model's one-sample step, for the prediction (needed with a delay, or with
         #: horizons longer than one sample; built always, it costs nothing unused)
         self._predict_step = ETDIntegrator(cfg.model, self.dt).build(backend)
-        self.flow = (FlowGainEstimator(cfg.model, self.dt, cfg.flow_adapt_rate,
-                                       cfg.flow_adapt_filter, cfg.flow_adapt_leak, cfg.i_max,
-                                       backend, n)
+        if cfg.flow_adapt_regression not in ('velocity', 'position'):
+            msg = ("flow_adapt_regression must be 'velocity' or 'position', got "
+                   f'{cfg.flow_adapt_regression!r}')
+            raise ValueError(msg)
+        estimator = (PositionFlowEstimator if cfg.flow_adapt_regression == 'position'
+                     else FlowGainEstimator)
+        self.flow = (estimator(cfg.model, self.dt, cfg.flow_adapt_rate, cfg.flow_adapt_filter,
+                               cfg.flow_adapt_leak, cfg.i_max, backend, n)
                      if cfg.flow_adapt else None)
+        #: observer_hold_correction's kappa [Pa s^2/m] (0.0: off)
+        self.hold_kappa = (hold_correction_gain(cfg.model, self.dt)
+                           if cfg.observer_hold_correction and cfg.observer else 0.0)
         self.reset()
 
 
@@ -204,6 +264,11 @@ class Controller:
         self.predicted: tuple[Any, Any, Any] = (0.0, 0.0, 0.0)
         self.theta_hat: Any = self.backend.full(self.n, 1.0)
         self.last_law: tuple[Any, ...] = (self.backend.full(self.n, 0.0),) * 7
+        #: feedback_filter: the filter's state by planned sample, the newest plan's samples
+        #: (``plan`` starts from the entry for its first sample - 1), and the state of the
+        #: newest sample planned (the start when no plan covered that sample)
+        self.filter_memory: dict[int, Any] = {}
+        self._filter_last: Any = zero
         if self.flow is not None:
             self.flow.reset()
 
@@ -220,7 +285,7 @@ class Controller:
     @property
     def estimator_eps(self) -> tuple[float, ...]:
         """Perturbation sizes of the entries of ``estimator_state`` (for ``eha check``)."""
-        return STATE_EPS if self.flow is not None else ()
+        return self.flow.STATE_EPS if self.flow is not None else ()
 
     @property
     def estimator_state(self) -> tuple[float, ...]:
@@ -231,7 +296,14 @@ class Controller:
     def estimator_state(self, values: tuple[float, ...] | list[float]) -> None:
         if self.flow is not None:
             self.flow.set_state(values)
-            self.theta_hat = self.flow.theta
+            flow = self.flow
+            self.theta_hat = flow.theta_out if isinstance(flow, PositionFlowEstimator) else flow.theta
+
+    @property
+    def filter_eps(self) -> tuple[float, ...]:
+        """Perturbation size of the feedback filter's state (for ``eha check``; empty
+        without ``feedback_filter``)."""
+        return (FILTER_EPS,) if self._filter else ()
 
     def ref_time(self, t: float) -> float:
         """The time whose reference a one-sample horizon needs for the state sampled at ``t``."""
@@ -271,12 +343,20 @@ class Controller:
         self.u_prev = full
         self._last_planned = -2  # the sign comes from the plan again
 
+    def assume_sign(self, sample: int, sign: float) -> None:
+        """The current planned for ``sample`` had the sign ``sign`` (Remark 2's sgn(u) for a
+        horizon starting at ``sample + 1``; ``eha check`` fixes it at its linearisation
+        point)."""
+        self._last_sign, self._last_planned = self.backend.full(self.n, sign), sample
+
     def carry_over(self, old: Controller) -> None:
         """Continue from ``old`` (a live parameter change): the observer's state, the load
-        estimate, the sample count and the plan."""
+        estimate, the sample count, the plan and the feedback filter's state."""
         self.observer.z, self.observer.primed = old.observer.z, old.observer.primed
         self.u_prev, self.mL_hat, self.k = old.u_prev, old.mL_hat, old.k
         self.plan_memory = old.plan_memory
+        if self._filter and old._filter:  # the same quantity (K (x - xd), Pa/s)
+            self.filter_memory, self._filter_last = old.filter_memory, old._filter_last
         self._last_planned = -2  # the sign comes from the plan again
 
     def predict(self, t: float, x1: Any, x2: Any, x3: Any) -> tuple[Any, Any, Any]:
@@ -288,16 +368,22 @@ class Controller:
             x1, x2, x3 = advance(x1, x2, x3, theta * get(k + i, zero), 0.0, mb, ma)
         return (x1, x2, x3)
 
-    def observe(self, y1: Any, y2: Any, y3: Any, k: int | None = None) -> None:
+    def observe(self, y1: Any, y2: Any, y3: Any, k: int | None = None,
+                accel: float | None = None) -> None:
         """One measured sample, the next one or sample ``k`` (after samples that never came:
-        the estimators step over the gap): the load observer and the flow estimator."""
+        the estimators step over the gap): the load observer and the flow estimator.
+
+        ``accel``: the reference acceleration x1d'' at the sample's own time t_k (not the
+        horizon's lead), for ``observer_hold_correction``: the observer gets
+        y3 - kappa x1d''(t_k).  None: no correction for this sample."""
         k = self.k = self.k + 1 if k is None or k <= self.k else k
         if self._observe:
-            self.mL_hat = self.observer.update(y1, y2, y3)
+            kappa = self.hold_kappa
+            self.mL_hat = self.observer.update(
+                y1, y2, y3 - kappa * accel if kappa and accel is not None else y3)
         flow = self.flow
-        if flow is not None:  # the command over [t_{k-1}, t_k)
-            flow.u_hold = self.plan_memory.get(k - 1, self._zero)
-            self.theta_hat = flow.update(y2, y3)
+        if flow is not None:  # with the command over [t_{k-1}, t_k)
+            self.theta_hat = flow.step(self.plan_memory.get(k - 1, self._zero), y1, y2, y3)
         self._batch.append((k, y1, y2, y3))
 
     def plan(self, refs: list[RefSample]) -> list[Any]:
@@ -335,9 +421,18 @@ class Controller:
         # planned, when the horizons follow each other sample by sample)
         sign = (self._last_sign if self._last_planned == first - 1
                 else self._sign_of(memory.get(first - 1, self._zero)))
+        if self._filter:  # the filter's state at first - 1, as the plan before had it
+            fbf = self.filter_memory.get(first - 1)
+            if fbf is None:
+                fbf = self._filter_last
+            filt = self.filter_memory = {}
         if len(refs) == 1:  # one sample: no model step after it
             r0, r1, r2, r3 = refs[0]
-            out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign)
+            if self._filter:
+                out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign, fbf)
+                filt[first] = self._filter_last = out[7]
+            else:
+                out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign)
             u, sign = finish(out[0], theta)
             memory[first] = u
             currents, pressures = [u], [out[5]]
@@ -345,7 +440,11 @@ class Controller:
         else:
             currents, pressures = [], []
             for r0, r1, r2, r3 in refs:
-                out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign)
+                if self._filter:  # the filter advances along the planned samples
+                    out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign, fbf)
+                    fbf = filt[first + len(currents)] = out[7]
+                else:
+                    out = self.last_law = law(x1, x2, x3, r0, r1, r2, r3, lb, la, sign)
                 u, sign = finish(out[0], theta)
                 if not currents:
                     self.planned_first(out, x1, r0)
@@ -353,6 +452,8 @@ class Controller:
                 pressures.append(out[5])
                 memory[first + len(currents) - 1] = u
                 x1, x2, x3 = advance(x1, x2, x3, theta * u, 0.0, mb, ma)
+            if self._filter:
+                self._filter_last = fbf
         self.pressures = pressures
         self.u_prev = u
         self._last_sign, self._last_planned = sign, first + len(refs) - 1
@@ -367,7 +468,9 @@ class Controller:
         """Called with the law's output for the first sample of every horizon (a hook for
         controllers with a state that integrates along the plan, see ``baselines``)."""
 
-    def step(self, t: float, y1: Any, y2: Any, y3: Any, ref: RefSample) -> Any:
-        """``observe`` the sample measured at ``t``, then ``plan`` one sample: its current."""
-        self.observe(y1, y2, y3)
+    def step(self, t: float, y1: Any, y2: Any, y3: Any, ref: RefSample,
+             accel: float | None = None) -> Any:
+        """``observe`` the sample measured at ``t`` (``accel``: x1d''(t), see ``observe``), then
+        ``plan`` one sample: its current."""
+        self.observe(y1, y2, y3, accel=accel)
         return self.plan([ref])[0]

@@ -204,8 +204,8 @@ class ControllerLoop:
         planned = self._planned
         for stamp, y1, y2, force in samples:
             k = self.sample_index(stamp)
-            ctrl.observe(y1, y2, force / area, k)
-            here = self.refs.at(stamp, True)
+            here = self.refs.at(stamp, True)  # x1d'' at the sample: the observer's correction
+            ctrl.observe(y1, y2, force / area, k, here[2] if here is not None else None)
             x1d = here[0] if here is not None else math.nan
             mL_hat = ctrl.mL_hat
             u, x3s = planned.pop(k, (0.0, math.nan))

@@ -49,6 +49,39 @@ The estimate also absorbs a plant alpha differing from the model's (x2 = theta q
 and the Ps error only up to the +-1.5 % variation of sqrt(Ps_p - s x3) / sqrt(Ps - s x3) with
 x3.  The pressure equation has no load term, so the estimator and the load observer of
 eq. (18) (mechanical equation only) do not see each other's errors.
+
+Issue 14, ``flow_adapt_regression: position`` (``PositionFlowEstimator``, the default).  The
+regression above fails near 1 kHz.  The hydraulic mode (914 Hz nominal, 760-1100 Hz over
+alpha, m x [0.7, 1.3]) turns by almost a full period per 1 ms sample, so the sampled x2
+carries its ringing aliased to f_mode - 1 kHz.  With the mode at ~1 kHz (alpha x1.2, m x0.84)
+a flow step q gives x2(t) = (q/alpha)(1 - cos wp t), which at the samples reads ~0 for the
+first 1 / |wp T - 2 pi| samples: the trapezoid misses 36-48 % of the flow and theta_hat
+settles 7-13 % off (the 1 kHz design's resonance band: 118 um at alpha x1.2; with the model
+equal to the plant the loop tracks to 4 um without the estimator, 124 um with it).  Since
+x2 = x1', the pressure equation integrates over [t_{k-1}, t_k] *exactly* to
+
+    (x3_k - x3_{k-1}) + alpha (x1_k - x1_{k-1}) + beta int x3 dt  =  theta T q_m(u_hold)  (*)
+
+with no sampled velocity in it: the position increment is the exact integral of x2, ringing
+and all.  What remains approximate is beta int x3 ~ beta T (x3_{k-1} + x3_k)/2 (beta T =
+2e-3) and the orifice root at the mean sampled pressure; k and b do not enter (*).  Both sides
+go through the same filter F as above.  The position enters with weight alpha: 35 um of
+position noise is 1.1 MPa in Y per sample, white, which the least squares average; but the
+noise of the first sample (where Y starts) stays in every later Y_k as
+-e^{-lambda T (k-1)} (alpha n1_0 + n3_0).  Unmodelled it biased the first ~50 ms by up to
+30 % (20 um RMS e1 on the nominal plant for some noise seeds), so that transient is the second
+regressor:
+
+    Y = theta Phi + c psi,    psi_k = e^{-lambda T (k-1)}  (psi = 1 at the first update),
+
+solved by the same weighted RLS (``POS_EXC_SQ``: below ~4 % of the largest flow the position
+noise outweighs the flow), with the covariance started and capped at ``POS_P_MAX`` = 1e5
+(theta may have to move by 40 % within ~50 ms: alpha x0.7 gives 1.43).  With the plant's
+alpha_p and the model's alpha, theta_hat -> theta_p alpha / alpha_p up to the pressure-change
+term F(dx3) (1e-3..3e-4 of Phi): the velocity gain the feed-forward alpha x1d' needs, so a
+stiffness error is absorbed as a flow-gain error (alpha itself as a regressor is not
+identifiable: its only separate signature is that same small term).  The controller uses
+theta_hat clipped to [OUT_MIN, OUT_MAX] (the estimator keeps its own state unclipped).
 """
 
 from __future__ import annotations
@@ -60,7 +93,9 @@ from typing import Any
 from eha_control.core.backend import SCALAR, Backend, kernel, sel, sqrt
 from eha_control.core.model import EHAParams
 
-__all__ = ['FlowGainEstimator', 'STATE_EPS', 'THETA_MAX', 'THETA_MIN', 'flow_gain_update']
+__all__ = ['FlowGainEstimator', 'OUT_MAX', 'OUT_MIN', 'POS_P_MAX', 'POS_STATE_EPS',
+           'PositionFlowEstimator', 'STATE_EPS', 'THETA_MAX', 'THETA_MIN', 'flow_gain_update',
+           'flow_position_update', 'make_flow_estimator']
 
 THETA_MIN, THETA_MAX = 0.25, 4.0
 #: excitation floor (Phi0 / scale)^2 of the leakage: Phi0 = 1 % of (largest flow) / lambda
@@ -78,6 +113,18 @@ EXC_SQ = 1.6e-3
 
 #: perturbation sizes of the entries of ``FlowGainEstimator.state`` (for ``eha check``)
 STATE_EPS = (1e-6, 1e-4, 1.0, 1.0, 1e-6, 1e-6, 1e-6, 1e-5, 1.0, 1e-7)
+
+# --- the position regression (issue 14, ``PositionFlowEstimator``) ---
+#: the theta_hat the controller uses (the estimator's own state stays in THETA_MIN..MAX)
+OUT_MIN, OUT_MAX = 0.5, 2.0
+#: covariance at the start and its cap; prior std of theta ~ sqrt(P) * (noise / scale)
+POS_P_MAX = 1.0e5
+#: weighted least squares: below ~4 % of the largest flow (starting, reversing, standing still)
+#: the 1.1 MPa of position noise in Y outweighs the flow; unweighted, those samples walk
+#: theta_hat off by +-15 % during 0.2 s at rest
+POS_EXC_SQ = 1.6e-3
+#: perturbation sizes of the entries of ``PositionFlowEstimator.state`` (for ``eha check``)
+POS_STATE_EPS = (1e-6, 1e-6, 1.0, 1.0, 1e-3, 1e-3, 1e-3, 1e-7, 1.0, 1e-7, 1e-6)
 
 
 @kernel
@@ -132,6 +179,9 @@ class FlowGainEstimator:
 
     Floats, or arrays of runs with ``backend=VECTOR`` (``n`` runs)."""
 
+    #: perturbation sizes of the entries of ``state`` (for ``eha check``)
+    STATE_EPS = STATE_EPS
+
     def __init__(self, model: EHAParams, dt: float, rate: float, filt: float, leak: float,
                  i_max: float, backend: Backend = SCALAR, n: int | None = None) -> None:
         if not (rate > 0.0 and filt > 0.0 and leak >= 0.0 and dt > 0.0):
@@ -149,7 +199,6 @@ class FlowGainEstimator:
         self._n = n
         self._backend = backend
         self.reset()
-
 
     def reset(self) -> None:
         """theta_hat = 1, empty filters, covariance at its cap; the next sample only primes."""
@@ -190,3 +239,147 @@ class FlowGainEstimator:
     def hold(self, u: Any) -> None:
         """Record the command that acts over the coming interval [k, k+1)."""
         self.u_hold = u
+
+    def step(self, u: Any, y1: Any, y2: Any, y3: Any) -> Any:
+        """``hold(u)`` (the command over the interval just ended), then ``update`` with the
+        measured sample: theta_hat to use at it (``Controller.observe``'s one call)."""
+        self.u_hold = u
+        return self.update(y2, y3)
+
+
+
+@kernel
+def flow_position_update(model: EHAParams, dt: float, scale: float, decay: float, lam: float,
+                         sigma: float) -> Callable[..., Any]:
+    """``update(state, u, y1, y3) -> state``: one sample of the position regression (*) of the
+    module doc (issue 14).
+
+    ``state`` = (theta_hat, c, Y, Phi, P11, P12, P22, x1 and x3 of the previous sample, psi,
+    theta_hat clipped to [OUT_MIN, OUT_MAX]); ``u`` is the command over the interval just
+    ended."""
+    alpha, beta, ps, vg = model.alpha, model.beta, model.Ps, model.valve_gain
+
+    def update(state: tuple[Any, ...], u: Any, y1: Any, y3: Any) -> tuple[Any, ...]:
+        theta, c, Y, Phi, p11, p12, p22, x1p, x3p, psi, _out = state
+        x3a = 0.5 * (x3p + y3)
+        lhs = (y3 - x3p) + alpha * (y1 - x1p) + dt * beta * x3a  # (*)
+        arg = ps - sel(u >= 0.0, x3a, -x3a)
+        q = sel(arg > 0.0, dt * vg * sqrt(arg) * u, 0.0)
+        Y = decay * Y + lhs
+        Phi = decay * Phi + q
+        psi = decay * psi
+        f1 = Phi / scale
+        y = Y / scale
+        ex = f1 * f1
+        wd = sqrt(ex / (ex + POS_EXC_SQ))  # excitation weighting of the regression
+        f1w, f2, y = f1 * wd, psi * wd, y * wd
+        a1, a2 = p11 * f1w + p12 * f2, p12 * f1w + p22 * f2
+        den = 1.0 + f1w * a1 + f2 * a2
+        k1, k2 = a1 / den, a2 / den
+        e = y - theta * f1w - c * f2
+        w_rest = PHI0_SQ / (ex + PHI0_SQ)  # 1 standing still, ~0 while moving
+        th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
+        cc = c + k2 * e - sigma * c * w_rest
+        g = (1.0 + lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
+        P11 = (p11 - k1 * a1) * g
+        P11 = sel(P11 < POS_P_MAX, P11, POS_P_MAX)  # min(P_MAX, .), NaN -> P_MAX alike
+        P12 = (p12 - k1 * a2) * g
+        P22 = (p22 - k2 * a2) * g
+        P22 = sel(P22 < POS_P_MAX, P22, POS_P_MAX)
+        lim = 0.99 * sqrt(P11 * P22)
+        P12 = sel(P12 > lim, lim, sel(P12 < -lim, -lim, P12))
+        theta = sel(th < THETA_MIN, THETA_MIN, sel(th > THETA_MAX, THETA_MAX, th))
+        c = sel(cc > C_MAX, C_MAX, sel(cc < -C_MAX, -C_MAX, cc))
+        out = sel(theta < OUT_MIN, OUT_MIN, sel(theta > OUT_MAX, OUT_MAX, theta))
+        return theta, c, Y, Phi, P11, P12, P22, y1, y3, psi, out
+
+    return update
+
+
+class PositionFlowEstimator:
+    """theta_hat from the exact position-increment regression (issue 14, module doc).
+
+    The interface of ``FlowGainEstimator``, except that ``update`` takes the measured position
+    too (``update(y1, y2, y3)``, y2 unused) and returns theta_hat clipped to [OUT_MIN,
+    OUT_MAX]; floats, or arrays of ``n`` runs with ``backend=VECTOR``."""
+
+    #: perturbation sizes of the entries of ``state`` (for ``eha check``)
+    STATE_EPS = POS_STATE_EPS
+
+    def __init__(self, model: EHAParams, dt: float, rate: float, filt: float, leak: float,
+                 i_max: float, backend: Backend = SCALAR, n: int | None = None) -> None:
+        if not (rate > 0.0 and filt > 0.0 and leak >= 0.0 and dt > 0.0):
+            msg = f'flow_adapt needs rate > 0, filter > 0, leak >= 0; got {rate}, {filt}, {leak}'
+            raise ValueError(msg)
+        self.p = model
+        self.dt = dt
+        self.lam = min(1.0, rate * dt)  #: forgetting per sample (when excited)
+        self.sigma = min(1.0, leak * dt)
+        self.decay = math.exp(-filt * dt)
+        #: regressor scale: Phi / scale is ~1 at the largest flow
+        self.scale = model.valve_gain * math.sqrt(model.Ps) * i_max / filt
+        self._update = flow_position_update.build(backend, model, dt, self.scale, self.decay,
+                                                  self.lam, self.sigma)
+        self._n = n
+        self._backend = backend
+        self.reset()
+
+    def reset(self) -> None:
+        """theta_hat = 1, empty filters, covariance at its cap, psi such that the first update
+        makes it 1; the next sample only primes."""
+        def f(value: float) -> Any:
+            return self._backend.full(self._n, value)
+
+        self._state: tuple[Any, ...] = (f(1.0), f(0.0), f(0.0), f(0.0), f(POS_P_MAX), f(0.0),
+                                        f(POS_P_MAX), f(0.0), f(0.0), f(1.0 / self.decay),
+                                        f(1.0))
+        self.u_hold: Any = f(0.0)
+        self._primed = False
+
+    @property
+    def state(self) -> tuple[Any, ...]:
+        """(theta_hat, c, Y, Phi, P11, P12, P22, x1 and x3 of the previous sample, command
+        over the interval, psi)."""
+        s = self._state
+        return (*s[:9], self.u_hold, s[9])
+
+    @property
+    def theta(self) -> Any:
+        """The estimator's own theta_hat (unclipped)."""
+        return self._state[0]
+
+    @property
+    def theta_out(self) -> Any:
+        """theta_hat as the controller uses it (clipped to [OUT_MIN, OUT_MAX])."""
+        return self._state[10]
+
+    @property
+    def c(self) -> Any:
+        """The coefficient of the start transient psi."""
+        return self._state[1]
+
+    def set_state(self, values: tuple[float, ...] | list[float]) -> None:
+        """Set the estimator's memory (``state``'s order); the next sample updates it."""
+        v = [float(x) for x in values]
+        th = v[0]
+        out = OUT_MIN if th < OUT_MIN else (OUT_MAX if th > OUT_MAX else th)
+        self._state, self.u_hold = (*v[:9], v[10], out), v[9]
+        self._primed = True
+
+    def update(self, y1: Any, y2: Any, y3: Any) -> Any:
+        """Take the measured state at sample k; return theta_hat (clipped) to use at k."""
+        if self._primed:
+            s = self._state = self._update(self._state, self.u_hold, y1, y3)
+        else:
+            s = self._state = (*self._state[:7], y1, y3, *self._state[9:])
+            self._primed = True
+        return s[10]
+
+    def hold(self, u: Any) -> None:
+        """Record the command that acts over the coming interval [k, k+1)."""
+        self.u_hold = u
+
+    def step(self, u: Any, y1: Any, y2: Any, y3: Any) -> Any:
+        """``hold(u)`` (the command over the interval just ended), then ``update``."""
+        self.u_hold = u
+        return self.update(y1, y2, y3)

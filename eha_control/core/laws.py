@@ -25,7 +25,9 @@ Every law is a ``@kernel`` factory (``eha_control.core.backend``): constants bou
 ``law(x1, x2, x3, r0, r1, r2, r3, bias, amp, sign_u) -> (u, bracket, e1, e2, e3, x3_star,
 tau_hat)`` with the load model tau_L = bias + amp sin(d x1) (the paper's observer: bias = 0,
 amp = mL_hat; a lumped disturbance observer: bias = d_hat, amp = 0) and ``r0..r3`` the
-reference x1d and its first three derivatives.
+reference x1d and its first three derivatives.  ``discrete_law`` with a ``filter_gain``
+(issue 14's ``feedback_filter``) takes the low-pass state of its feedback as an eleventh
+argument and returns the new one as an eighth value.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from eha_control.core.backend import cos, kernel, sel, sin, sqrt
+from eha_control.core.backend import cos, isfinite, kernel, sel, sin, sqrt
 from eha_control.core.model import EHAParams, expm, linear_matrix
 
 __all__ = [
@@ -143,8 +145,8 @@ def sigma_law(p: EHAParams, sigma: tuple[float, float, float]) -> Callable[..., 
 
 
 @kernel
-def discrete_law(p: EHAParams, gain: tuple[float, float, float], dt: float
-                 ) -> Callable[..., Any]:
+def discrete_law(p: EHAParams, gain: tuple[float, float, float], dt: float,
+                 filter_gain: float = 0.0) -> Callable[..., Any]:
     """Flatness feed-forward + discrete state feedback, then the linearising division of (11).
 
     Desired state from flatness (eq. 9 with the load model along the reference):
@@ -154,11 +156,47 @@ def discrete_law(p: EHAParams, gain: tuple[float, float, float], dt: float
     q_fb = -K (x - xd) with K placed on the exact ZOH model (``place_discrete``);
     u = q / (gamma kv sqrt(Ps - sgn(u) x3)).  The x1d'''' term of q_d' is not carried by the
     reference (~1e-8 of q_d here) and is left out.
+
+    ``filter_gain`` g = e^{-w T} > 0 (issue 14, ``feedback_filter`` w): the state feedback
+    fb = K (x - xd) goes through a first-order low-pass, fbf = g fbf_prev + (1 - g) fb, and the
+    bracket carries fbf in its place.  The law then takes the filter's state at the sample
+    before as an eleventh argument and returns the new one as an eighth value (fb does not
+    depend on sgn(u), so both signs of ``exact_sign`` filter the same fb).  Why: K x is
+    proportional to alpha x1 + x3, which is free of the *model's* hydraulic mode for any m but
+    not of the mode of a plant with another alpha; there (1 - alpha/alpha_p) x3_ring is
+    delayed pressure feedback on the plant's mode, with the phase of a prediction through the
+    wrong mode, and at alpha x0.7 with 6 samples of prediction it undamped the mode (aliased
+    to 235 Hz).  Blind above ~100 Hz of aliased frequency, the feedback cannot; the cost is
+    w_rigid / w = 2 deg of phase at the 20 rad/s rigid-body pole.
     """
     m, a_, k, b, d = p.m, p.A, p.k, p.b, p.d
     alpha, beta, ps, vg = p.alpha, p.beta, p.Ps, p.valve_gain
     half_dt = 0.5 * dt
     g0, g1, g2 = gain
+    lpg = filter_gain
+
+    if lpg:
+        def law_filtered(x1: Any, x2: Any, x3: Any, r0: float, r1: float, r2: float,
+                         r3: float, bias: Any, amp: Any, sign_u: Any, fbf: Any
+                         ) -> tuple[Any, ...]:
+            tau_d = bias + amp * sin(d * r0)
+            tau_d1 = amp * cos(d * r0) * d * r1
+            x3d = (m * r2 + b * r1 + k * r0 + tau_d) / a_
+            x3d_dot = (m * r3 + b * r2 + k * r1 + tau_d1) / a_
+            q_d = x3d_dot + alpha * r1 + beta * x3d
+            q_d_dot = alpha * r2 + beta * x3d_dot
+            e1, e2, e3 = x1 - r0, x2 - r1, x3 - x3d
+            fb = g0 * e1 + g1 * e2 + g2 * e3
+            fbf = fb + lpg * (fbf - fb)  # g fbf_prev + (1 - g) fb
+            bracket = q_d + half_dt * q_d_dot - fbf
+            arg = ps - sign_u * x3
+            root = sel(arg > 0.0, sqrt(arg), 0.0)
+            u = sel(root > 0.0, bracket / (vg * root), 0.0)
+            # a non-finite state (a diverged sample) must not stay in the filter for good
+            fbf = sel(isfinite(fbf), fbf, 0.0)
+            return u, bracket, e1, e2, e3, x3d, bias + amp * sin(d * x1), fbf
+
+        return law_filtered
 
     def law(x1: Any, x2: Any, x3: Any, r0: float, r1: float, r2: float, r3: float, bias: Any,
             amp: Any, sign_u: Any) -> tuple[Any, ...]:

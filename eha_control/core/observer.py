@@ -17,10 +17,18 @@ decay rate never depends on the direction of motion.
 
 Discrete implementation: z is integrated by forward Euler at the sample rate; the estimate
 that goes with sample k is taken before z moves on to k + 1.
+
+Issue 14, ``observer_hold_correction``: at 1 kHz the pressure samples are not the continuous
+pressure the equation is written for.  Each step of the zero-order-hold command rings the
+hydraulic mode, and at the samples that ringing sums to an offset proportional to the
+acceleration (``hold_correction_gain``: x3_k - x3(t_k) = kappa x2', kappa = -1.12e4 Pa s^2/m at
+914 Hz), which eq. (18) takes for load (+3.6 N of the +3.8 N bias of the 1 kHz design).  The
+controller feeds the observer x3_k - kappa x1d''(t_k) (``Controller.observe``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -28,7 +36,12 @@ from typing import Any
 from eha_control.core.backend import SCALAR, Backend, kernel, sin
 from eha_control.core.model import EHAParams
 
-__all__ = ['LoadObserver', 'ObserverGains', 'observer_update']
+__all__ = ['ALIAS_MIN', 'LoadObserver', 'ObserverGains', 'hold_correction_gain',
+           'observer_update']
+
+#: ``hold_correction_gain``: no correction when the model's hydraulic mode aliases to below
+#: this fraction of the sample rate
+ALIAS_MIN = 0.01
 
 
 @dataclass(frozen=True)
@@ -96,3 +109,53 @@ class LoadObserver:
             self.primed = True
         self.z, mL_hat, _ = self._update(self.z, x1, x2, x3)
         return mL_hat
+
+
+def hold_correction_gain(model: EHAParams, dt: float) -> float:
+    """kappa [Pa s^2/m] of the observer's hold-interval correction (issue 14).
+
+    Under a zero-order-hold flow the sampled pressure is not the continuous one: each step of
+    the command rings the hydraulic mode, which turns by wp T (~330 deg at 914 Hz) per sample.
+    For a flow ramping at q' (what a constant acceleration x2' = q'/alpha needs) the ringing
+    sums, at the samples, to a constant offset
+
+        x3_k - x3(t_k) = kappa x2',   kappa = (m/A) (wp T / (2 tan(wp T / 2)) - 1)
+
+    (k = b = beta = 0; -11.3 m/A = -1.12e4 Pa s^2/m for the paper's plant at 1 kHz: the samples
+    read the inertial pressure m x2'/A times -10.3).  Eq. (18) integrates A x3 over the
+    interval as if the sample were its mean, so it takes kappa A x2' for load: with
+    x2' ~ -w^2 x1 and sin(d x1) ~ d x1 that is a load amplitude of -kappa A w^2 / d = +3.6 N.
+
+    Computed from the exact ZOH model of the (x2, x3) pair of the linear part (b and beta
+    included): the ramp response x_k = a k + c of x_{k+1} = Phi x_k + Gamma q_k, q_k = k T,
+    against the continuous one; kappa = (c3 - c3_cont) T / a2.  With k != 0 the spring force
+    k x1 is treated as part of the slow load (k << alpha A).
+
+    0 (no correction) when the model's mode aliases to below ALIAS_MIN of the sample rate
+    (|f_mode - n f_s| < 10 Hz at 1 kHz): the offset is quasi-static only for motion well below
+    the aliased frequency, and kappa grows without bound as the alias goes to 0.  Also 0 when
+    the pair has no sampled equivalent (a singular system).
+    """
+    import numpy as np
+
+    from eha_control.core.model import expm, linear_matrix
+
+    cycles = model.hydraulic_frequency * dt / (2.0 * math.pi)
+    if abs(cycles - round(cycles)) < ALIAS_MIN:
+        return 0.0
+    lin = linear_matrix(model)[1:, 1:]  # (x2, x3): [[-b/m, A/m], [-alpha, -beta]]
+    big = np.zeros((3, 3))
+    big[0:2, 0:2] = lin * dt
+    big[1, 2] = dt  # the flow enters x3'
+    e = expm(big)
+    phi, gam = e[0:2, 0:2], e[0:2, 2]
+    try:
+        a = np.linalg.solve(np.eye(2) - phi, gam * dt)
+        c = -np.linalg.solve(np.eye(2) - phi, a)
+        a_cont = -np.linalg.solve(lin, np.array([0.0, 1.0]))
+        c_cont = np.linalg.solve(lin, a_cont)
+    except np.linalg.LinAlgError:
+        return 0.0
+    if not a[0] != 0.0:
+        return 0.0
+    return float((c[1] - c_cont[1]) * dt / a[0])

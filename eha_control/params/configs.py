@@ -39,6 +39,9 @@ def controller_config(values: dict[str, Any]) -> ControllerConfig:
         flow_adapt_rate=values['flow_adapt_rate'],
         flow_adapt_filter=values['flow_adapt_filter'],
         flow_adapt_leak=values['flow_adapt_leak'],
+        flow_adapt_regression=values['flow_adapt_regression'],
+        observer_hold_correction=values['observer_hold_correction'],
+        feedback_filter=values['feedback_filter'],
     )
 
 

@@ -180,6 +180,24 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'flow_adapt_leak': _nonneg(0.1, 'flow_adapt: leakage of theta to 1 (and of the '
                                    'covariance) when not excited (standing still)', '1/s',
                                    1000.0),
+        # --- no resonance band (issue 14: eha_control.core.flow_adapt, observer, laws) ---
+        'flow_adapt_regression': Spec(str, 'position', "flow_adapt: 'position' integrates the "
+                                      'pressure equation with the position increment, exact '
+                                      'over the hold interval whatever the hydraulic mode does '
+                                      "between samples (issue 14); 'velocity' with the "
+                                      'trapezoid of the sampled velocity (issue 7), which misses '
+                                      'up to half the flow when the mode is near the sample '
+                                      'rate', '', choices=('velocity', 'position')),
+        'observer_hold_correction': Spec(bool, True, 'feed the load observer the pressure '
+                                         "sample less kappa x1d'' at the sample, the offset the "
+                                         'ringing of the zero-order-hold steps puts into it '
+                                         '(observer.hold_correction_gain; removes the 1 kHz '
+                                         'load-estimate bias)'),
+        'feedback_filter': _nonneg(600.0, 'discrete design: bandwidth of a first-order '
+                                   'low-pass on the state feedback K (x - xd) (0: off); above '
+                                   'it the feedback is blind to the hydraulic mode aliased by '
+                                   "a plant whose stiffness is off the model's, which long "
+                                   'predictions otherwise undamp', 'rad/s', 1.0e5),
         # --- baselines (eha_control.core.baselines, issue 7) ---
         'controller': Spec(str, 'flatness_observer', "position controller: 'flatness_observer' "
                            "(paper: cascade + load observer), 'flatness' (observer off), 'dob' "
