@@ -265,8 +265,33 @@ def model_of_text(data: bytes) -> Verdict:
     except _OracleDuplicate:
         return _refuse('line', 'duplicate key')
     except yaml.YAMLError:
-        return _refuse('line', 'line ', 'offset')
+        doc = _tab_inside_plain_scalars(text)
+        if doc is None:
+            return _refuse('line', 'line ', 'offset')
     return model(doc)
+
+
+def _tab_inside_plain_scalars(text: str) -> Any:
+    """libyaml (load_params, and rcl) reads a tab between two characters of a plain scalar
+    as part of it (``600<TAB>.0`` is the string '600\t.0'); pure PyYAML refuses the file.
+    The same document read with such tabs taken into the scalar, or None."""
+    mark = '\ue000'
+    if '\t' not in text or mark in text:
+        return None
+    try:
+        doc = yaml.load(re.sub(r'(?<=[^\s:#])\t(?=[^\s#])', mark, text),  # noqa: S506
+                        Loader=_OracleLoader)
+    except (yaml.YAMLError, _OracleDuplicate):
+        return None
+
+    def back(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {back(k): back(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [back(x) for x in v]
+        return v.replace(mark, '\t') if isinstance(v, str) else v
+
+    return back(doc)
 
 
 # --------------------------------------------------------------------------- the mutants
