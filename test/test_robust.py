@@ -44,6 +44,20 @@ CASES = [
                                    'eha_controller.pole_real=200.0',
                                    'eha_controller.pole_wn=3000.0'], 0.3),
     ('eha.yaml', 1000.0, 1, 1, ['eha_controller.controller=flatness'], 0.5),  # observer off
+    # issue 14 at the live loop's timing: position regression, observer hold correction and
+    # feedback filter (eha.yaml), M = 5 samples per message, deadline 4, horizon 16
+    ('eha.yaml', 1000.0, 4, 2, ['eha_sim.samples_per_message=5', 'eha_sim.command_delay=4',
+                                'eha_controller.delay_comp=4', 'eha_controller.horizon=16'], 1.0),
+    # the filter through sign_mode numerator's two branches, M = 2
+    ('eha.yaml', 1000.0, 2, 1, ['eha_sim.samples_per_message=2', 'eha_sim.command_delay=2',
+                                'eha_controller.delay_comp=2', 'eha_controller.horizon=8',
+                                'eha_controller.sign_mode=numerator'], 0.6),
+    # the three terms off
+    ('eha.yaml', 1000.0, 3, 1, ['eha_sim.samples_per_message=4', 'eha_sim.command_delay=3',
+                                'eha_controller.delay_comp=3', 'eha_controller.horizon=12',
+                                'eha_controller.flow_adapt_regression=velocity',
+                                'eha_controller.observer_hold_correction=false',
+                                'eha_controller.feedback_filter=0.0'], 0.6),
 ]
 
 

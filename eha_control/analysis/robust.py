@@ -12,6 +12,10 @@ stream, and the metrics are ``metrics.compute_metrics`` column by column.
 ``test/test_robust.py`` proves it: each column of a batch equals ``offline.simulate`` of that
 parameter set and seed (x1 within 1e-9 m).  A diverged run is frozen where it left the
 envelope (|x1| >= 1 m, non-finite, |x3| >= 10 Ps) and counted unstable.
+
+Issue 14: ``sweep`` runs one-dimensional grids instead of the draws (``--sweep
+NAME=LO:HI:STEP``: one plant factor off nominal, the same noise seed at every point), all in
+one batch.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from eha_control.core.model import etd_advance, etd_matrices, stack_matrices
 from eha_control.params import controller_config, reference_from
 from eha_sim.config import plant_config
 
-__all__ = ['DRAWN', 'BatchResult', 'draw_factors', 'simulate_batch', 'summary']
+__all__ = ['DRAWN', 'BatchResult', 'draw_factors', 'parse_sweep', 'simulate_batch', 'summary',
+           'sweep']
 
 #: plant parameters drawn per run (``eha_sim`` names); mL is the load amplitude
 DRAWN = ('alpha', 'beta', 'gamma', 'm', 'Ps', 'mL')
@@ -217,3 +222,67 @@ def summary(res: BatchResult) -> dict[str, Any]:
         {'index': int(i), 'seed': int(res.seeds[i]),
          'factors': {k: float(v[i]) for k, v in res.factors.items()}} for i in unstable[:10]]
     return out
+
+
+# --------------------------------------------------------------------------- the sweep
+def parse_sweep(text: str, names: tuple[str, ...] = DRAWN) -> tuple[str, np.ndarray]:
+    """``NAME=LO:HI:STEP`` -> (NAME, factors LO, LO + STEP, ..., HI) (HI included when on the grid).
+
+    NAME is one of ``names`` (default ``DRAWN``); the factors multiply the file's value."""
+    name, sep, rng = text.partition('=')
+    parts = rng.split(':')
+    if not sep or name not in names or len(parts) != 3:
+        msg = (f'--sweep {text!r}: expected NAME=LO:HI:STEP with NAME one of '
+               f'{", ".join(names)}, e.g. alpha=0.7:1.3:0.005')
+        raise ValueError(msg)
+    try:
+        lo, hi, step = (float(v) for v in parts)
+    except ValueError:
+        msg = f'--sweep {text!r}: LO, HI and STEP must be numbers'
+        raise ValueError(msg) from None
+    if not (step > 0.0 and 0.0 < lo <= hi and math.isfinite(hi)):
+        msg = f'--sweep {text!r}: need 0 < LO <= HI and STEP > 0'
+        raise ValueError(msg)
+    count = int(math.floor((hi - lo) / step + 1e-9)) + 1
+    if count > 100_000:
+        msg = f'--sweep {text!r}: {count} points is too many'
+        raise ValueError(msg)
+    return name, np.round(lo + step * np.arange(count), 12)
+
+
+def sweep(params: dict[str, dict[str, Any]], grids: list[tuple[str, np.ndarray]],
+          duration: float = 2.0, delay: int = 0, seed: int | None = None
+          ) -> tuple[list[dict[str, Any]], BatchResult]:
+    """One-dimensional grids, one parameter off nominal at a time, all in one batch.
+
+    Every point runs with the same noise seed (``seed``, default ``eha_sim.seed``), so each
+    point is ``eha sim`` with that one parameter scaled.  Returns one summary per grid
+    (points, RMS e1 per point, the worst stable point, the unstable points) and the batch."""
+    total = sum(len(g) for _, g in grids)
+    factors = {n: np.ones(total) for n in dict.fromkeys(n for n, _ in grids)}
+    at = 0
+    for name, grid in grids:
+        factors[name][at:at + len(grid)] = grid
+        at += len(grid)
+    noise_seed = int(params['eha_sim']['seed']) if seed is None else int(seed)
+    res = simulate_batch(params, factors, duration, delay,
+                         seeds=np.full(total, noise_seed, dtype=np.int64))
+    out = []
+    at = 0
+    for name, grid in grids:
+        sl = slice(at, at + len(grid))
+        at += len(grid)
+        rms, ok = res.rms_e1_m[sl], res.stable[sl] & np.isfinite(res.rms_e1_m[sl])
+        entry: dict[str, Any] = {
+            'param': name, 'points': len(grid), 'factors': [float(v) for v in grid],
+            'rms_e1_m': [float(v) if np.isfinite(v) else None for v in rms],
+            'stable': [bool(v) for v in ok], 'stable_fraction': float(np.mean(ok)),
+            'unstable_factors': [float(v) for v in grid[~ok]], 'seed': noise_seed,
+        }
+        if np.any(ok):
+            i = int(np.flatnonzero(ok)[int(np.argmax(rms[ok]))])
+            entry['worst'] = {'factor': float(grid[i]), 'rms_e1_m': float(rms[i]),
+                              'max_abs_e1_m': float(res.max_abs_e1_m[sl][i])}
+            entry['median_rms_e1_m'] = float(np.median(rms[ok]))
+        out.append(entry)
+    return out, res
