@@ -21,10 +21,17 @@ from typing import Any
 
 from eha_control import params as P
 
-__all__ = ['COMPOSED_PROCESS', 'PLANT_PROCESSES', 'RUN_OWNED', 'ProcessSpec', 'bound_udp_ports',
-           'choose_domain_id', 'cpu_now', 'cpu_seconds', 'die_with_parent', 'free_udp_port',
-           'log_tail', 'process_specs', 'ros_arg', 'stop_processes']
+__all__ = ['COMPOSED_PROCESS', 'EMULATOR_PRIORITY', 'PLANT_PROCESSES', 'RUN_OWNED',
+           'ProcessSpec', 'bound_udp_ports', 'choose_domain_id', 'cpu_now', 'cpu_seconds',
+           'die_with_parent', 'free_udp_port', 'log_tail', 'process_specs', 'ros_arg',
+           'stop_processes']
 
+
+#: ``--plant emulator``: the device emulator's SCHED_FIFO priority (0: normal scheduling).
+#: Measured 2026-12-17 on this VM beside other engineers' work (load 2-3), 5 s at 5 samples
+#: per message: normal scheduling 35-63 watchdog trips, the emulator woken up to 20 ms
+#: late; FIFO 14-16 trips, at most 4 ms late.  Refused inside robot-class's cgroup.
+EMULATOR_PRIORITY = 20
 
 #: the plant side: when it dies the run cannot go on (its end is still waited for)
 PLANT_PROCESSES = frozenset({'eha_sim', 'eha_emulator', 'eha_composed'})
@@ -48,16 +55,34 @@ class ProcessSpec:
     subscribes_ground_truth: bool = False  #: the sim waits for it before sample 0
     ros: bool = True  #: False: not a ROS node (the emulator): ``--params FILE`` + ros_args
 
-    def command(self, params_file: Path) -> list[str]:
-        """The console script installed with this interpreter (else the one on PATH), else
-        ``python -m``: the way ``ros2 run`` would start it."""
+    def head(self) -> list[str]:
+        """The executable: the console script installed with this interpreter (else the one
+        on PATH), else ``python -m``: the way ``ros2 run`` would start it."""
         here = Path(sys.executable).parent / self.executable
         exe = str(here) if here.is_file() and os.access(here, os.X_OK) else shutil.which(
             self.executable)
-        head = [exe] if exe else [sys.executable, '-m', self.module]
+        return [exe] if exe else [sys.executable, '-m', self.module]
+
+    def arguments(self, params_file: Path) -> list[str]:
+        """The command line after the executable (what its ``sys.argv[1:]`` holds)."""
         if not self.ros:
-            return [*head, '--params', str(params_file), *self.ros_args]
-        return [*head, '--ros-args', '--params-file', str(params_file), *self.ros_args]
+            return ['--params', str(params_file), *self.ros_args]
+        return ['--ros-args', '--params-file', str(params_file), *self.ros_args]
+
+    def command(self, params_file: Path) -> list[str]:
+        """The whole command line: ``head() + arguments()``."""
+        return [*self.head(), *self.arguments(params_file)]
+
+    def argv0(self) -> str:
+        """``sys.argv[0]`` of the started process: the console script, or with
+        ``python -m`` the module's file."""
+        head = self.head()
+        if len(head) == 1:
+            return head[0]
+        import importlib.util
+
+        spec = importlib.util.find_spec(self.module)
+        return str(spec.origin) if spec is not None and spec.origin else self.module
 
 
 #: node-local parameters that ``eha run`` sets on its own: ``--set`` refuses them
@@ -66,6 +91,9 @@ RUN_OWNED = {
     'eha_sim.summary_file': 'it reads the sim summary from its log directory',
     'eha_sim.wait_for_subscribers': 'it counts its monitor and the recorder',
     'eha_controller.wait_for_subscribers': 'it counts its monitor and the recorder',
+    'eha_sim.wait_for_readers': 'it counts the recorder (start-up handshake)',
+    'eha_controller.wait_for_readers': 'it counts the recorder (start-up handshake)',
+    'eha_reference.wait_for_readers': 'it counts the recorder (start-up handshake)',
     'eha_sim.use_sim_time': 'use --mode',
     'eha_controller.use_sim_time': 'use --mode',
     'eha_reference.use_sim_time': 'use --mode',
@@ -96,8 +124,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     file's ``eha_sim`` section and ``--set eha_sim.*`` reach it) talking to ``eha_emulator``
     on ``device_port`` (the emulator runs the plant model of the same section).
 
-    ``expect_samples``: what the recorder waits for on stop (``joint_states`` samples; 0:
-    unknown).
+    ``expect_samples``: what the recorder waits for on stop (samples of each series topic;
+    0: unknown).  With ``realtime_priority`` the recorder runs under SCHED_FIFO below it.
 
     ``one_process``: the three nodes run in one ``eha_composed`` process (one executor;
     ``eha_sim.ros.composed``); its command line carries every node's ``-p node:name:=``
@@ -116,6 +144,9 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     watchers = monitors + sum(s.subscribes_ground_truth for s in specs)
     for s in specs:
         s.ros_args += ros_arg(s.name, 'use_sim_time', lockstep)
+        # the start-up handshake: each writer of the loop waits for its readers, the
+        # recorder's included (eha_control.params.node_local.WAIT_FOR_READERS)
+        s.ros_args += ros_arg(s.name, 'wait_for_readers', int(record is not None))
         if realtime_priority and s.name in ('eha_sim', 'eha_controller'):
             s.ros_args += ros_arg(s.name, 'realtime_priority', realtime_priority)
         for name, value in sorted(overrides.get(s.name, {}).items()):
@@ -129,8 +160,10 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
                  for n in sorted(overrides) for k, v in sorted(overrides[n].items())]
         specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
                                  recording.RECORDER_MODULE,
-                                 recording.recorder_args(record, params_file, texts,
-                                                         expect_samples),
+                                 [*recording.recorder_args(record, params_file, texts,
+                                                           expect_samples, realtime_priority),
+                                  *ros_arg(recording.RECORDER_NODE, 'defer_ground_truth',
+                                           False)],
                                  subscribes_ground_truth=True))
         watchers += 1
     # --- end eha_recorder
@@ -153,10 +186,15 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
         # the emulator is a Python process on a shared machine, not real-time firmware:
         # allow it stalls of up to 50 ms before its silence counts as a device fault
         sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
-        emu = ['--port', str(device_port)]
+        # the emulator stands for firmware on a device of its own, which this host's load
+        # does not stall: SCHED_FIFO where permitted (its log says; it takes ~10 % of a
+        # core and sleeps between messages, so it starves nobody)
+        emu = ['--port', str(device_port), '--realtime-priority', str(EMULATOR_PRIORITY)]
+        from eha_control.params.node_local import DEVICE_SAFETY
+
         for name, value in sorted(overrides.get('eha_sim', {}).items()):
-            if name not in P.SCHEMA['eha_sim']:
-                continue  # node-local (safety, scheduling): the driver node's, not the device's
+            if name not in P.SCHEMA['eha_sim'] and name not in DEVICE_SAFETY:
+                continue  # node-local (run length, scheduling): the driver node's only
             text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
             emu += ['--set', f'eha_sim.{name}={text}']
         specs.insert(0, ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.device.emulator', emu,
@@ -214,17 +252,25 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def stop_processes(procs: dict[str, subprocess.Popen[bytes]], *, finished: bool = True
-                   ) -> None:
+def stop_processes(procs: dict[str, subprocess.Popen[bytes]], *, finished: bool = True,
+                   readers_done: bool = False) -> None:
     """End every process (SIGINT, then SIGTERM, then SIGKILL).  The recorder goes first,
     while the nodes still run: a reliable reader that fell behind is repaired from the
     writers' history, which ends with the writer, so the recorder drains (its own SIGINT
-    handling) before the publishers go."""
+    handling: until it holds every expected sample) before the publishers go.
+
+    ``finished``: the plant completed its run; it ends by itself once every reader
+    acknowledged its last samples, and is given up to 4 s for that first, unless
+    ``readers_done``: ``eha run``'s own readers hold the whole run already (the monitor has
+    closed), so the only reader that may still need the writers is the recorder, whose
+    drain comes first anyway.  A reader acknowledges on the writer's heartbeat (every 3 s in
+    Fast DDS), so waiting for the plant would mostly wait for that."""
     from eha_control.cli.recording import RECORDER_NODE
 
     # a plant that finished its run ends by itself once every reader acknowledged its last
     # samples (it waits for that): let it, so no reader loses the run's tail
-    plant = [p for n, p in procs.items() if n in PLANT_PROCESSES] if finished else []
+    plant = ([p for n, p in procs.items() if n in PLANT_PROCESSES]
+             if finished and not readers_done else [])
     end = time.monotonic() + 4.0
     while time.monotonic() < end and any(p.poll() is None for p in plant):
         time.sleep(0.05)

@@ -203,8 +203,8 @@ def _foreign(key: str, name: str, source: str) -> str:
                f' (its nodes: {", ".join(PACKAGE_NODES)})'))
 
 
-def load_params(path: str | Path | None, *,
-                foreign: list[str] | None = None) -> dict[str, dict[str, Any]]:
+def load_params(path: str | Path | None, *, foreign: list[str] | None = None,
+                node_local: bool = False) -> dict[str, dict[str, Any]]:
     """Load a ROS 2 params YAML into ``{node: {name: value}}`` over the defaults, validated.
 
     No file (``None``): the defaults, which are the shipped design (``config/eha.yaml``).
@@ -218,16 +218,17 @@ def load_params(path: str | Path | None, *,
     A node name with a wildcard (``/**``, ``/ns/*``, ``eha_*``) is shared: its values apply to
     every matching node that declares them, and must be declared by one of them.  Sections
     apply in this order: shared ones, then the node's own (in file order, the later wins).
-    ``eha_driver`` is checked against ``eha_sim``'s schema, ``eha_recorder``'s values by the
-    recorder itself.  A section for a node that is not one of this package's
+    ``eha_driver`` is checked against ``eha_sim``'s schema, ``eha_recorder`` (no schema section)
+    against its node-local parameters alone.  A section for a node that is not one of this package's
     (``schema.PACKAGE_NODES``) is an error naming the closest node (``eha_controler is no node
     of eha_joint; did you mean eha_controller?``): ROS ignores such a section, so a typo
     would run the defaults unseen.  With ``foreign`` (a list: the nodes, whose params file
     may configure other packages' nodes too) those messages are appended to it instead.
 
     A node's own parameters (``eha_control.params.node_local``: ``command_timeout``,
-    ``realtime_priority``, ...) are checked the same way but not returned: the nodes read
-    them from the file.
+    ``realtime_priority``, ...) are checked the same way but not returned (the nodes read
+    them from the file), unless ``node_local`` is true: then those its own section sets are
+    in its dict too (the device emulator reads the plant's safety limits this way).
     """
     out = defaults()
     if path is None:
@@ -271,17 +272,18 @@ def load_params(path: str | Path | None, *,
                 if node in out:
                     out[node][name] = v
     for node, values in per_node:  # each section checked whole; a later one wins
-        if node not in SCHEMA and node not in SECTION_OF:
-            continue  # eha_recorder: its own parameters, checked by the recorder node
+        schema = SCHEMA.get(SECTION_OF.get(node, node), {})  # eha_recorder: node-local only
         for name, value in values.items():
             if name in ROS_STANDARD:
                 _check_standard(node, name, value, source)
-            elif name in SCHEMA[SECTION_OF.get(node, node)]:
+            elif name in schema:
                 v = check(node, name, value, source)
                 if node in out:
                     out[node][name] = v
             else:
-                check(node, name, value, source, node_local=True)
+                v = check(node, name, value, source, node_local=True)
+                if node_local and node in out:
+                    out[node][name] = v
     return out
 
 

@@ -64,6 +64,8 @@ class Spec:
             return 'true or false'
         if self.type is str:
             return 'a non-empty string'
+        if self.type is list:
+            return 'a list of strings'
         left = '(' if self.lo_open else '['
         lo = '-inf' if self.lo == -INF else f'{self.lo:g}'
         hi = 'inf' if self.hi == INF else f'{self.hi:g}'
@@ -125,12 +127,12 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'velocity_noise_std': _nonneg(0.0, 'velocity noise sigma', 'm/s'),
         'max_step': _f(1.0e-4, 'largest plant integration step', 's', 0.0, 1.0e-3, lo_open=True),
         'i_max': _pos(0.05, 'valve current limit applied by the plant', 'A'),
-        'command_delay': Spec(int, 1, 'the command deadline d in samples: the horizon '
+        'command_delay': Spec(int, 4, 'the command deadline d in samples: the horizon '
                               'that answers a message whose newest sample is k starts at '
                               'sample k + d, so it has d sample periods to arrive (set the '
                               "controller's delay_comp to the same d)", '', 1, 20,
                               read_only=True),
-        'samples_per_message': Spec(int, 1, 'samples M per joint_state_series message (and '
+        'samples_per_message': Spec(int, 5, 'samples M per joint_state_series message (and '
                                     'per observation message): the loop runs on every '
                                     'sample, the messages at rate_hz / M', '', 1, 50,
                                     read_only=True),
@@ -161,9 +163,9 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'sign_mode': Spec(str, 'previous', "sgn(u) in eq. (11): 'previous' sample (Remark 2) "
                           "or 'numerator' (exact: the sign of the bracket)", '',
                           choices=('previous', 'numerator')),
-        'delay_comp': Spec(int, 1, 'samples of transport delay compensated by prediction',
+        'delay_comp': Spec(int, 4, 'samples of transport delay compensated by prediction',
                            '', 0, 20),
-        'horizon': Spec(int, 1, 'currents per valve_command: the plan for this many samples '
+        'horizon': Spec(int, 16, 'currents per valve_command: the plan for this many samples '
                         'from the deadline on (packetized predictive control); at least '
                         'samples_per_message, more to ride through late or lost commands',
                         '', 1, 200, read_only=True),
@@ -222,7 +224,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         'step_time': _nonneg(0.2, 'step: start time', 's'),
         'step_duration': _pos(0.3, 'step: transition duration (septic, C^3)', 's'),
         'position': _f(0.0, 'constant: position; step: start position', 'm', -0.05, 0.05),
-        'preview': Spec(int, 20, 'reference points per message (1 per sample, from the stamp)',
+        'preview': Spec(int, 64, 'reference points per message (1 per sample, from the stamp)',
                         '', 1, 1000),
     },
 }
@@ -260,6 +262,8 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
     ``node_local``: also accept the node's own parameters (``eha_control.params.node_local``).
     ``node`` may be ``eha_driver``: its section is checked against ``eha_sim``'s schema."""
     specs = SCHEMA.get(SECTION_OF.get(node, node))
+    if specs is None and node in NODE_LOCAL:  # eha_recorder: node-local parameters only
+        specs = {}
     if specs is None:
         near = closest(node, NODES, NODE_CUTOFF)
         msg = (f'{source}: unknown node section {node!r}; expected one of {", ".join(NODES)}'
@@ -292,6 +296,9 @@ def check(node: str, name: str, value: Any, source: str = '<value>', *,
             msg = f'{where} has the wrong type: expected {spec.range_text()}'
             raise ParamError(msg)
     elif not isinstance(value, spec.type):
+        msg = f'{where} has the wrong type: expected {spec.range_text()}'
+        raise ParamError(msg)
+    if spec.type is list and not all(isinstance(x, str) for x in value):
         msg = f'{where} has the wrong type: expected {spec.range_text()}'
         raise ParamError(msg)
     if spec.choices and value not in spec.choices:

@@ -24,7 +24,8 @@ __all__ = ['Monitor']
 class Monitor:
     """A node in its own context and thread (see the module doc)."""
 
-    def __init__(self, domain: int, rate_hz: float, *, series: bool) -> None:
+    def __init__(self, domain: int, rate_hz: float, *, series: bool,
+                 handshake: bool = False) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
@@ -37,6 +38,8 @@ class Monitor:
         self.node = rclpy.create_node('eha_run_monitor', context=self.context)
         self.lock = threading.Lock()
         self.plant_diag: dict[str, str] = {}  #: the plant's newest /diagnostics values
+        #: every node's newest /diagnostics values, by node (hardware_id)
+        self.node_diag: dict[str, dict[str, str]] = {}
         self.truth: dict[int, tuple[float, float]] = {}  #: stamp -> (x1, mL), unjoined
         self.ctrl: dict[int, tuple[float, float, float]] = {}  #: stamp -> (x1d, u, mL_hat)
         self.rows: list[tuple[int, float, float, float, float, float]] = []
@@ -61,21 +64,32 @@ class Monitor:
         if series:
             # controller_state first; sim/ground_truth only once that one has matched the
             # controller: the sim starts when it sees our ground-truth subscription, so by
-            # then both are matched and no sample of either topic is missed
+            # then both are matched and no sample of either topic is missed.  ``handshake``
+            # (the nodes' wait_for_readers): the controller subscribes to the samples only
+            # once its controller_state has our reader, and the sim waits for that: both now
             self._ctrl_sub = self.node.create_subscription(
                 contract.CONTROLLER_STATE.type, contract.CONTROLLER_STATE.name, self._on_ctrl,
                 contract.CONTROLLER_STATE.qos(), raw=True)
-            self._arm_timer = self.node.create_timer(0.02, self._arm)
+            if handshake:
+                self._truth_sub = self._subscribe_truth()
+            else:
+                self._arm_timer = self.node.create_timer(0.02, self._arm)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = False
         self.thread = threading.Thread(target=self._spin, name='eha-run-monitor', daemon=True)
         self.thread.start()
 
+    @staticmethod
+    def subscriptions(*, series: bool) -> int:
+        """The ``sim/ground_truth`` and ``controller_state`` subscriptions a monitor makes
+        (before it exists: ``eha run`` starts the nodes first)."""
+        return 1 if series else 0
+
     @property
     def watchers(self) -> int:
         """The ``sim/ground_truth`` and ``controller_state`` subscriptions it makes."""
-        return 1 if self.series else 0
+        return self.subscriptions(series=self.series)
 
     def _arm(self) -> None:
         if self._truth_sub is not None:
@@ -87,10 +101,13 @@ class Monitor:
         if self._matched_at is None:
             self._matched_at = now
         if now - self._matched_at >= 0.5:
-            self._truth_sub = self.node.create_subscription(
-                contract.GROUND_TRUTH.type, contract.GROUND_TRUTH.name, self._on_truth,
-                contract.GROUND_TRUTH.qos(), raw=True)
+            self._truth_sub = self._subscribe_truth()
             self._arm_timer.cancel()
+
+    def _subscribe_truth(self) -> Any:
+        return self.node.create_subscription(
+            contract.GROUND_TRUTH.type, contract.GROUND_TRUTH.name, self._on_truth,
+            contract.GROUND_TRUTH.qos(), raw=True)
 
     def _spin(self) -> None:
         while not self._stop and self.context.ok():
@@ -103,9 +120,11 @@ class Monitor:
 
     def _on_diag(self, msg: Any) -> None:
         for st in msg.status:
-            if st.hardware_id == 'eha_sim':
-                with self.lock:
-                    self.plant_diag = {kv.key: kv.value for kv in st.values}
+            values = {kv.key: kv.value for kv in st.values}
+            with self.lock:
+                self.node_diag[st.hardware_id] = values
+                if st.hardware_id == 'eha_sim':
+                    self.plant_diag = values
 
     def _join(self, stamp: int, x1: float, mL: float, x1d: float, u: float, mL_hat: float
               ) -> None:
@@ -151,10 +170,10 @@ class Monitor:
         except ValueError:
             return 0
 
-    def diag(self) -> dict[str, str]:
-        """The plant's newest ``/diagnostics`` values."""
+    def diag(self, node: str = 'eha_sim') -> dict[str, str]:
+        """A node's newest ``/diagnostics`` values (default: the plant's)."""
         with self.lock:
-            return dict(self.plant_diag)
+            return dict(self.plant_diag if node == 'eha_sim' else self.node_diag.get(node, {}))
 
     def caught_up(self, n: int) -> bool:
         """Series mode: ``n`` samples seen and the newest one joined (else: always)."""
@@ -187,9 +206,11 @@ class Monitor:
         return math.sqrt(sum(v * v for v in e) / len(e)) if e else None
 
     def close(self) -> None:
-        """Stop the thread and the node."""
+        """Stop the thread and the node (idempotent; what it collected stays readable)."""
         import rclpy
 
+        if self._stop:
+            return  # (closed already: the data stay)
         self._stop = True
         self.thread.join(5.0)
         self.executor.shutdown()

@@ -11,7 +11,9 @@ Per message of samples (``samples_per_message``, M) the node publishes
 ``joint_state_series`` (the loop's input), ``applied_current`` and, when the device knows it,
 ``sim/ground_truth``; ``joint_states`` carries the newest sample at ``joint_states_rate`` for
 the standard tools.  Every ``valve_command`` is admitted or refused (counted), saturated and
-forwarded to the device.  A ``DriverError`` puts the plant in its safe state (0 A, an error
+forwarded to the device; the plant takes them from one controller session (``frame_id``) at a
+time, until that one is silent for ``session_timeout`` (default: ``command_timeout``;
+``PlantLoop.admit``).  A ``DriverError`` puts the plant in its safe state (0 A, an error
 log line, an ERROR on ``/diagnostics``) and it keeps trying; it never exits for a device
 fault.  ``SimNode`` is ``PlantNode`` over ``SimDriver``; ``eha_sim.ros.driver_node.DriverNode``
 is the same node over a UDP device.
@@ -68,6 +70,7 @@ SECTION = 'eha_sim'
 EXTRAS = PLANT_EXTRAS
 _HANDSHAKE_PERIOD_S = 0.1
 _SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
+_ACK_WAIT_S = 2.0  #: at exit: longest wait for the readers' acknowledgement of the samples
 
 
 class PlantNode(Node):
@@ -102,7 +105,9 @@ class PlantNode(Node):
         duration = x['duration']
         n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
         self.timing = PlantTiming(self.dt_ns, batch, delay, n_samples,
-                                  max(1, round(x['max_command_age'] * 1e9 / self.dt_ns)))
+                                  max(1, round(x['max_command_age'] * 1e9 / self.dt_ns)),
+                                  session_timeout_ns=int(
+                                      (x['session_timeout'] or x['command_timeout']) * 1e9))
         self.loop = PlantLoop(self.timing)
         self.device = HorizonBuffer(
             delay, batch, None if self.lockstep else int(x['command_timeout'] * 1e9),
@@ -130,6 +135,7 @@ class PlantNode(Node):
         self._last_reading: Reading | None = None
         self.fault_samples = 0
         self.source_counts = [0] * len(SOURCES)  #: samples by where their current came from
+        self._last_rx_ns: int | None = None  #: receipt of the newest command admitted
         self.watchdog_trips = 0
         self._cpu_first: float | None = None
         self._cpu_end: float | None = None
@@ -137,7 +143,9 @@ class PlantNode(Node):
         self.max_lateness_ns = 0
         self.late_wakeups = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._wait_timer = self.create_timer(0.05, self._check_start, clock=steady)
+        self._handshake = int(x['wait_for_readers'])  #: recorders to wait for (-1: off)
+        self._wait_timer = self.create_timer(0.05 if self._handshake < 0 else 0.01,
+                                             self._check_start, clock=steady)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self._hs_timer = None
         self._tick_timer = None
@@ -171,12 +179,13 @@ class PlantNode(Node):
 
     def _make_endpoints(self) -> None:
         pub = self.create_publisher
+        per_s = 1e9 / (self.timing.batch * self.dt_ns)  # messages per second
         self.pub_series = pub(contract.JOINT_STATE_SERIES.type, contract.JOINT_STATE_SERIES.name,
-                              contract.JOINT_STATE_SERIES.writer_qos())
+                              contract.JOINT_STATE_SERIES.writer_qos(per_s))
         self.pub_truth = pub(contract.GROUND_TRUTH.type, contract.GROUND_TRUTH.name,
-                             contract.GROUND_TRUTH.writer_qos())
+                             contract.GROUND_TRUTH.writer_qos(per_s))
         self.pub_applied = pub(contract.APPLIED_CURRENT.type, contract.APPLIED_CURRENT.name,
-                               contract.APPLIED_CURRENT.writer_qos())
+                               contract.APPLIED_CURRENT.writer_qos(per_s))
         self.pub_joint_states = pub(contract.JOINT_STATES.type, contract.JOINT_STATES.name,
                                     contract.JOINT_STATES.qos())
         self.pub_diag = pub(contract.DIAGNOSTICS.type, contract.DIAGNOSTICS.name,
@@ -199,6 +208,17 @@ class PlantNode(Node):
     def describe(self) -> str:
         """The driver, for the start-up log line."""
         return type(self.driver).__name__
+
+    def start_sample_clock(self) -> int:
+        """Realtime start: the monotonic time of sample 0 [ns], one period from the return
+        (the tick timer is created then).  A hardware driver node adopts the device's clock
+        here (``eha_sim.ros.driver_node``)."""
+        return time.monotonic_ns() + self.dt_ns
+
+    def sample_clock(self) -> int:
+        """Realtime: the monotonic time of sample 0 now [ns] (a driver node follows the
+        device's clock; the sim's is fixed at the start)."""
+        return self.epoch_mono
 
     def sample_time(self, k: int) -> int | None:
         """The device's time of sample ``k`` (monotonic ns); None in lockstep."""
@@ -231,17 +251,27 @@ class PlantNode(Node):
             self._publish_diagnostics()
 
     def _read(self, until: int) -> list[Reading]:
-        """The device's samples up to ``until`` ([] on a fault: safe state, counted)."""
+        """The device's samples up to ``until`` ([] when it cannot be read: safe state,
+        counted).  A sample the device reports a fault with is a fault too, but it is
+        published (the device measured it and applied its safe 0 A over it); a non-finite
+        one is not."""
         try:
             readings = self.driver.read(until)
-            for r in readings:
-                if r.faults:
-                    raise DriverError('device reports ' + ', '.join(r.faults))
-                if not (math.isfinite(r.x1) and math.isfinite(r.x2) and math.isfinite(r.x3)):
-                    raise DriverError(f'non-finite reading {(r.x1, r.x2, r.x3)}')
         except DriverError as exc:
             self._fault('read', exc)
             return []
+        faulty = next((r for r in readings if r.faults), None)
+        if faulty is not None:
+            self._fault('read', DriverError('device reports ' + ', '.join(faulty.faults)))
+        bad = [r for r in readings
+               if not (math.isfinite(r.x1) and math.isfinite(r.x2) and math.isfinite(r.x3))]
+        if bad:
+            r = bad[0]
+            self._fault('read', DriverError(f'non-finite reading {(r.x1, r.x2, r.x3)}'))
+            readings = [r for r in readings
+                        if math.isfinite(r.x1) and math.isfinite(r.x2) and math.isfinite(r.x3)]
+        if faulty is not None or bad:
+            return readings
         if self.safety.fault_text is not None and self.safety.clear_fault(time.monotonic_ns()):
             self.driver.enable()
             self.get_logger().info('driver healthy again: commands are applied again')
@@ -282,19 +312,20 @@ class PlantNode(Node):
                 self.safety.fault_text = None
                 self.driver.enable()
                 self.get_logger().info(f'{self.describe()}: device answers now')
-        need = self.extra['wait_for_subscribers']
-        ready = (self.pub_series.get_subscription_count() >= 1
-                 and self.pub_truth.get_subscription_count() >= need)
-        if not self.lockstep:
-            ready = ready and self.sub_cmd.get_publisher_count() >= 1
         now = time.monotonic()
-        if not ready:
+        if not self._loop_ready():
             self._ready_since = None
             return
         if self._ready_since is None:
             self._ready_since = now
-        if not self.lockstep and now - self._ready_since < _SETTLE_S:
+        if self._handshake < 0 and not self.lockstep and now - self._ready_since < _SETTLE_S:
             return
+        if not self.lockstep:
+            try:
+                epoch_mono = self.start_sample_clock()
+            except DriverError as exc:
+                self._fault('start', exc)
+                return
         self._wait_timer.cancel()  # (destroying a timer inside its own callback upsets
         # the EventsExecutor's timer bookkeeping in rclpy 7.1.6)
         self.started = True
@@ -306,9 +337,31 @@ class PlantNode(Node):
             # sample 0 is one period from now; the timer's grid is its creation time + n M dt,
             # so it fires at the time of each message's newest sample
             period = self.timing.batch * self.dt_ns
-            self.loop.epoch_ns = self.get_clock().now().nanoseconds + self.dt_ns
-            self.epoch_mono = time.monotonic_ns() + self.dt_ns
+            self.epoch_mono = epoch_mono
+            self.loop.epoch_ns = (self.get_clock().now().nanoseconds
+                                  + epoch_mono - time.monotonic_ns())
             self._tick_timer = self.create_timer(period * 1e-9, self._on_tick)
+
+    def _loop_ready(self) -> bool:
+        """Every reader sample 0 must reach is matched (see ``wait_for_readers``)."""
+        need = self.extra['wait_for_subscribers']
+        if self.pub_truth.get_subscription_count() < need:
+            return False
+        if not self.lockstep and self.sub_cmd.get_publisher_count() < 1:
+            return False
+        rec = self._handshake
+        if rec < 0:  # off: one joint_state_series reader, then _SETTLE_S
+            return self.pub_series.get_subscription_count() >= 1
+        # the controller (it subscribes once its own writers are matched) and, in realtime,
+        # the reference (it takes its t = 0 from the first sample; likewise), and the
+        # recorders on every topic of the sample
+        loop = 1 if self.lockstep else 2
+        return (self.pub_series.get_subscription_count() >= loop + rec
+                and self.pub_applied.get_subscription_count() >= rec
+                and (not self._joint_states_every
+                     or self.pub_joint_states.get_subscription_count() >= rec)
+                and (self.pub_clock is None
+                     or self.pub_clock.get_subscription_count() >= 1 + rec))
 
     def _republish_first(self) -> None:
         if not self.handshake:
@@ -323,8 +376,11 @@ class PlantNode(Node):
         if self.finished or self.loop.done:
             return
         now = time.monotonic_ns()
+        self.epoch_mono = self.sample_clock()
         due = self.loop.due(now - self.epoch_mono, self.dt_ns // 2)
-        late = now - (self.epoch_mono + due * self.dt_ns)
+        # late against the time of the next message's newest sample (when it was due)
+        expected = self.epoch_mono + (self.loop.published + self.timing.batch) * self.dt_ns
+        late = now - expected
         self.max_lateness_ns = max(self.max_lateness_ns, late)
         if late > self.timing.batch * self.dt_ns:
             self.late_wakeups += 1
@@ -357,8 +413,9 @@ class PlantNode(Node):
         then ``/clock`` (lockstep), ``applied_current``, ``sim/ground_truth`` and, every so
         many messages, ``joint_states``."""
         loop, dt = self.loop, self.dt_ns
-        stamp = loop.stamp(rows[0].k)
-        offsets = [i * dt for i in range(len(rows))]
+        k0 = rows[0].k
+        stamp = loop.stamp(k0)
+        offsets = [(r.k - k0) * dt for r in rows]  # (a device may have lost a sample)
         area = self.area
         values = []
         for r in rows:
@@ -415,7 +472,7 @@ class PlantNode(Node):
     def _on_command(self, data: bytes) -> None:
         rx = time.monotonic_ns()
         try:
-            answered, _session, points = cdr.read_horizon_cdr(data, self.joint)
+            answered, session, points = cdr.read_horizon_cdr(data, self.joint)
         except contract.ContractError as exc:
             self._reject('malformed', str(exc))
             return
@@ -427,12 +484,19 @@ class PlantNode(Node):
             return
         now_sample = (None if self.lockstep else
                       self.loop.stamp((rx - self.epoch_mono) // self.dt_ns))
-        horizon = self.loop.admit(answered, points, rx, now_sample)
+        horizon = self.loop.admit(answered, points, rx, now_sample, session)
         if isinstance(horizon, str):
-            if horizon != 'duplicate':  # (a reply to a re-published handshake message)
+            if horizon == 'foreign_session':
+                self._reject(horizon, f'from session {session!r}: the plant takes commands '
+                             f'from {self.loop.session!r} until it is silent for '
+                             'session_timeout')
+            elif horizon != 'duplicate':  # (a reply to a re-published handshake message)
                 self._reject(horizon, f'answers sample stamp {answered} ns, newest '
                              f'published {self.loop.stamp(self.loop.published)} ns')
             return
+        if self.loop.session_changes != self._session_changes:
+            self._session_changed()
+        self._last_rx_ns = rx
         currents = self.safety.admit(horizon.currents)
         if currents is not None:
             try:
@@ -446,6 +510,20 @@ class PlantNode(Node):
                 if self._hs_timer is not None:
                     self._hs_timer.cancel()
             self._advance_lockstep()
+
+    _session_changes = 0
+
+    def _session_changed(self) -> None:
+        """A controller session took the plant (the first, or after the holder fell silent)."""
+        self._session_changes = self.loop.session_changes
+        old, new, silent_ns = self.loop.last_change or (None, '', 0)
+        if old is None:
+            self.get_logger().info(f'commands from controller session {new!r}; other sessions '
+                                   'are refused while it is not silent for session_timeout')
+        else:
+            self.get_logger().warning(
+                f'controller session {new!r} takes over from {old!r}, silent for '
+                f'{silent_ns * 1e-6:.1f} ms (> session_timeout)')
 
     # -- reporting ----------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
@@ -462,6 +540,10 @@ class PlantNode(Node):
             'stroke_contacts': getattr(getattr(self.driver, 'plant', None),
                                        'stroke_contacts', None),
             'first_publish_mono_ns': self.loop.first_pub_ns,
+            # the newest command's receipt on the sample clock (realtime): sample index
+            'last_command_rx_sample': ((self._last_rx_ns - self.epoch_mono) / self.dt_ns
+                                       if self._last_rx_ns is not None and not self.lockstep
+                                       else None),
             'cpu_percent': self._cpu_percent(),
         })
         out.update(self.safety.status())
@@ -508,13 +590,7 @@ class PlantNode(Node):
         self._write_summary()
         self._summary_written = True
         self._publish_diagnostics()
-        # the run's last samples reach every reader before this process (and its writers,
-        # with the samples they hold for a reader that lags) goes
-        from rclpy.duration import Duration
-
-        for pub in (self.pub_series, self.pub_applied, self.pub_truth):
-            pub.wait_for_all_acked(Duration(seconds=2.0))
-        self.finished = True
+        self.finished = True  # (close() waits for the readers before the process goes)
 
     def _publish_diagnostics(self) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
@@ -534,9 +610,21 @@ class PlantNode(Node):
         self.pub_diag.publish(arr)
 
     def close(self) -> None:
-        """At exit: the summary (if the run started), the device safe and closed."""
+        """At exit: the summary (if the run started), every reader's acknowledgement of the
+        samples published (a reliable writer that goes takes the samples it still holds for
+        a reader that lags with it: at most 2 s for all of them; a reader acknowledges at the
+        writer's next heartbeat, or by going away), the device safe and closed."""
         if self.started and not self._summary_written:
             self._write_summary()
+        from rclpy.duration import Duration
+
+        end = time.monotonic() + _ACK_WAIT_S
+        try:
+            for pub in (self.pub_series, self.pub_applied, self.pub_truth):
+                left = max(0.0, end - time.monotonic())
+                pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+        except (KeyboardInterrupt, RuntimeError) as exc:  # a second stop signal: go now
+            self.get_logger().warning(f'not waiting for the readers any longer: {exc!r}')
         try:
             self.driver.safe()
             self.driver.close()
