@@ -95,7 +95,7 @@ from eha_control.core.model import EHAParams
 
 __all__ = ['FlowGainEstimator', 'OUT_MAX', 'OUT_MIN', 'POS_P_MAX', 'POS_STATE_EPS',
            'PositionFlowEstimator', 'STATE_EPS', 'THETA_MAX', 'THETA_MIN', 'flow_gain_update',
-           'flow_position_update', 'make_flow_estimator']
+           'flow_position_update']
 
 THETA_MIN, THETA_MAX = 0.25, 4.0
 #: excitation floor (Phi0 / scale)^2 of the leakage: Phi0 = 1 % of (largest flow) / lambda
