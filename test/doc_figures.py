@@ -24,7 +24,7 @@ DOC = REPO / 'docs' / 'control.md'
 
 NO_FLOW = ('--set', 'eha_controller.flow_adapt=false')
 PAPER_50K = ('--params', 'config/paper.yaml', '--rate', '50000', '--delay', '0')
-EHA_1K = ('--params', 'config/eha.yaml', '--rate', '1000', '--delay', '1')
+EHA_1K = ('--params', 'config/eha.yaml', '--rate', '1000')  # the file's own delay (delay_comp)
 
 #: (label, eha sim arguments) of the design table
 SIM_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -32,8 +32,8 @@ SIM_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ('same, noise off', PAPER_50K + ('--case', '1', '--noise', 'off')),
     ('same, `--observer off`', PAPER_50K + ('--case', '1', '--observer', 'off')),
     ('paper.yaml, 50 kHz, case 2', PAPER_50K + ('--case', '2')),
-    ('**eha.yaml, 1 kHz, delay 1, case 1**', EHA_1K + ('--case', '1')),
-    ('**eha.yaml, 1 kHz, delay 1, case 2**', EHA_1K + ('--case', '2')),
+    ('**eha.yaml, 1 kHz, file timing (5/4/16), case 1**', EHA_1K + ('--case', '1')),
+    ('**eha.yaml, 1 kHz, file timing (5/4/16), case 2**', EHA_1K + ('--case', '2')),
     ('eha.yaml without `flow_adapt`, case 1', EHA_1K + ('--case', '1') + NO_FLOW),
     ('eha.yaml, plant m × 0.8', EHA_1K + ('--case', '1', '--set', 'eha_sim.m=0.4')),
     ('eha.yaml without `flow_adapt`, plant gamma × 0.8',
@@ -52,7 +52,7 @@ FLOW_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
 
 CHECK_ROWS: tuple[tuple[str, ...], ...] = (
     ('config/paper.yaml', '--rate', '1000', '--delay', '1'),
-    ('config/eha.yaml', '--rate', '1000', '--delay', '1'),
+    ('config/eha.yaml', '--rate', '1000'),
 )
 
 
@@ -92,7 +92,7 @@ def sim_table() -> str:
 
 
 def flow_table() -> str:
-    rows = ['| plant (controller nominal), 1 kHz, delay 1, noise on | case 1 | case 2 | '
+    rows = ['| plant (controller nominal), 1 kHz, file timing, noise on | case 1 | case 2 | '
             'without `flow_adapt` (case 1) |', '|---|---|---|---|']
     for label, extra in FLOW_ROWS:
         c1 = sim(*EHA_1K, '--case', '1', *extra)['rms_e1_m']

@@ -185,16 +185,18 @@ def test_observer_off_loses_the_load(paper_runs: dict) -> None:
     assert 1e-4 < off.metrics['max_abs_e1_m'] < 5e-4
 
 
-@pytest.mark.parametrize(('config', 'rate', 'delay'), [('eha.yaml', 1000.0, 1),
+@pytest.mark.parametrize(('config', 'rate', 'delay'), [('eha.yaml', 1000.0, None),
                                                        ('paper.yaml', 50000.0, 0)])
 def test_pid_with_the_rule_is_stable_and_tracks(config: str, rate: float, delay: int) -> None:
     from eha_control.analysis.compare import pid_tuning
 
     w, z = pid_tuning(EHAParams(), rate)
-    res = simulate(_params(config, rate, 2, ['eha_controller.controller=pid',
-                                             f'eha_controller.pid_bandwidth={w}',
-                                             f'eha_controller.pid_zeta={z}']),
-                   0.6 if rate > 10000 else 2.0, delay)
+    p = _params(config, rate, 2, ['eha_controller.controller=pid',
+                                  f'eha_controller.pid_bandwidth={w}',
+                                  f'eha_controller.pid_zeta={z}'])
+    if delay is None:  # the file's own timing: deadline = command_delay (= delay_comp)
+        delay = int(p['eha_sim']['command_delay'])
+    res = simulate(p, 0.6 if rate > 10000 else 2.0, delay)
     assert res.metrics['stable']
     assert res.metrics['rms_e1_m'] < 20e-6  # < 0.2 % of the 15 mm amplitude
     assert np.all(np.isnan(res.mL_hat))

@@ -99,8 +99,8 @@ def test_check_sweep_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert rc == 0 and '5 samples per message (radius of the 5-sample map)' in text
     with pytest.raises(SystemExit):
         check.main([str(CONFIG / 'eha.yaml'), '--sweep', 'mL=0.9:1.1:0.1'])
-    assert check.main([str(CONFIG / 'eha.yaml'), '--set', 'eha_sim.samples_per_message=5']) == 2
-    assert 'horizon' in capsys.readouterr().err  # horizon 1 < 5 samples per message
+    assert check.main([str(CONFIG / 'eha.yaml'), '--set', 'eha_controller.horizon=1']) == 2
+    assert 'horizon' in capsys.readouterr().err  # horizon 1 < the file's 5 samples per message
 
 
 def _unstable(m: int, d: int, h: int) -> dict[str, dict[str, Any]]:
@@ -143,7 +143,7 @@ def test_one_sample_messages_are_the_one_sample_map() -> None:
     """M = 1: the state is plant, the delay line, the controller's plan memory (the command
     over the last interval included) and the filter; every eigenvalue is that of the map the
     check used before horizons (the same radius)."""
-    p = load_params(CONFIG / 'eha.yaml')
+    p = _timing(load_params(CONFIG / 'eha.yaml'), 1, 1, 1)  # the file's default is 5, 4, 16
     jac = closed_loop_jacobian(p, 1)
     n_est = len(Controller(controller_config(p['eha_controller'])).estimator_state)
     assert jac.shape[0] == loop_size(p, 1) + n_est == 3 + 1 + 2 + 1 + 11

@@ -41,7 +41,8 @@ def params(*sets: str, case: int = 1, noise: bool = True) -> dict[str, dict[str,
 
 def run(p: dict[str, dict[str, Any]], monkeypatch: pytest.MonkeyPatch,
         duration: float = 2.0) -> tuple[offline.SimResult, Any]:
-    """offline.simulate with one sample of delay, returning the controller it built too."""
+    """offline.simulate at the file's own timing (deadline = command_delay), returning the
+    controller it built too."""
     made: list[Any] = []
     build = offline.make_controller
 
@@ -50,7 +51,7 @@ def run(p: dict[str, dict[str, Any]], monkeypatch: pytest.MonkeyPatch,
         return made[-1]
 
     monkeypatch.setattr(offline, 'make_controller', capture)
-    return offline.simulate(p, duration, 1), made[0]
+    return offline.simulate(p, duration, int(p['eha_sim']['command_delay'])), made[0]
 
 
 @pytest.mark.parametrize('case', [1, 2])

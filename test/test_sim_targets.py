@@ -43,8 +43,8 @@ def test_paper_mode_case2() -> None:
 
 @pytest.mark.parametrize('case,limit', [(1, 5e-6), (2, 6e-6)])
 def test_1khz_design_nominal(case: int, limit: float) -> None:
-    res = sim('--params', 'config/eha.yaml', '--rate', '1000', '--delay', '1', '--noise', 'on',
-              '--case', str(case))
+    # the file's own timing (5 samples per message, deadline = delay_comp = 4, horizon 16)
+    res = sim('--params', 'config/eha.yaml', '--rate', '1000', '--noise', 'on', '--case', str(case))
     assert res['stable'] and res['rms_e1_m'] <= limit, res
 
 
