@@ -117,12 +117,16 @@ def procs() -> Iterable[Any]:
 
 @pytest.fixture(scope='session')
 def offline_run() -> Any:
-    """``offline.simulate(config/eha.yaml, 0.6 s, delay 1)``: the run the report tests and
-    the no-rclpy check write as bags."""
+    """``offline.simulate(config/eha.yaml, 0.6 s)`` at one sample per message and a deadline
+    of 1 (the file's design, the loop timing of M = 1): the run the report tests and the
+    no-rclpy check write as bags."""
     from eha_control.analysis.offline import simulate
     from eha_control.params import config_path, load_params
 
-    return simulate(load_params(config_path('eha.yaml')), duration=0.6, delay=1)
+    p = load_params(config_path('eha.yaml'))
+    p['eha_sim'].update(samples_per_message=1, command_delay=1)
+    p['eha_controller']['delay_comp'] = 1
+    return simulate(p, duration=0.6, delay=1)
 
 
 @pytest.fixture(scope='session')

@@ -47,8 +47,15 @@ def write_run_bag(path: Path, res: Any, *, mode: str = 'lockstep', drop: Collect
 
     store = get_typestore(Stores.ROS2_JAZZY)
     m = batch or int(res.params['eha_sim']['samples_per_message'])
-    custom = {'eha.params_yaml': params_file.read_text(),
-              'eha.params_file': str(params_file)} if params_file else {}
+    if params_file:
+        custom = {'eha.params_yaml': params_file.read_text(),
+                  'eha.params_file': str(params_file)}
+    else:  # the run's own values, as the recorder stores its params file
+        import yaml
+
+        custom = {'eha.params_yaml': yaml.safe_dump(
+            {node: {'ros__parameters': dict(v)} for node, v in res.params.items()},
+            sort_keys=True)}
     if overrides:
         custom['eha.overrides'] = overrides
     w = BagWriter(path, chunk_bytes=chunk_bytes, custom_data=custom)

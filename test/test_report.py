@@ -33,8 +33,8 @@ def run5():
     from eha_control.params import load_params
 
     p = load_params(config_path('eha.yaml'))
-    p['eha_sim']['samples_per_message'] = 5
-    p['eha_controller']['horizon'] = 10
+    p['eha_sim'].update(samples_per_message=5, command_delay=1)
+    p['eha_controller'].update(horizon=10, delay_comp=1)
     return simulate(p, duration=0.6, delay=1)
 
 

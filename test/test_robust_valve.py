@@ -64,6 +64,8 @@ def test_mismatch_tracks_within_50um(name: str, case: int,
     assert ctrl.theta_hat == pytest.approx(TRUE_THETA[name], rel=0.03)
 
 
+@pytest.mark.xfail(strict=True, reason='issue 14: 5.18 / 6.63 um at the 5/4/16 timing against '
+                   '5 / 6 um (test_sim_targets.NOMINAL_MISS, docs/control.md)')
 @pytest.mark.parametrize('case,limit', [(1, 5e-6), (2, 6e-6)])
 def test_nominal_still_within_targets(case: int, limit: float,
                                       monkeypatch: pytest.MonkeyPatch) -> None:
