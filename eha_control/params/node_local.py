@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 
-__all__ = ['CONTROLLER_EXTRAS', 'DEVICE_SAFETY', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL',
+__all__ = ['AUTOSTART', 'CONTROLLER_EXTRAS', 'DEVICE_SAFETY', 'DRIVER_EXTRAS', 'Extra', 'NODE_LOCAL',
            'OBSERVATION_SAMPLES', 'PLANT_EXTRAS', 'REALTIME_PRIORITY', 'RECORDER_EXTRAS',
            'RECORDER_PRIORITY_BELOW',
            'REFERENCE_EXTRAS', 'SAFETY_EXTRAS', 'SIM_RUN_EXTRAS', 'WAIT_FOR_READERS',
@@ -109,8 +109,15 @@ SAFETY_EXTRAS = tuple(Extra(n, d, desc, lo, hi) for n, d, desc, lo, hi in SAFETY
 #: the values it gives the driver node
 DEVICE_SAFETY = ('command_timeout', 'safe_current', 'position_min', 'position_max',
                  'velocity_limit')
+#: every plant node is a lifecycle node (``rclpy.lifecycle``): who drives its transitions
+AUTOSTART = Extra(
+    'autostart', True, 'lifecycle: true = the node configures (opens the device) and '
+    'activates (enables the valve) itself, as soon as it can; false = it waits in '
+    "'unconfigured' for a manager (eha run, or ros2 lifecycle set /eha_sim configure, then "
+    'activate).  No current leaves the plant before activate; deactivate drives it to 0 A and '
+    'latches it there')
 #: every plant node (``eha_sim.ros.sim_node.PlantNode``: the sim and the drivers)
-PLANT_EXTRAS = SIM_RUN_EXTRAS + SAFETY_EXTRAS + (REALTIME_PRIORITY,)
+PLANT_EXTRAS = SIM_RUN_EXTRAS + SAFETY_EXTRAS + (REALTIME_PRIORITY, AUTOSTART)
 
 DRIVER_EXTRAS = (
     Extra('device_host', '127.0.0.1', 'actuator address (UDP, wire format eha_sim.device.wire)'),

@@ -30,6 +30,22 @@ Modes (``use_sim_time``):
   Start-up handshake: the first message (and its ``/clock``) is re-published every 0.1 s
   until its command comes back, so late discovery cannot lose it.
 
+Lifecycle (``rclpy.lifecycle``, as ros2_control's hardware components and the common drivers):
+the node is a managed node with the standard services (``~/change_state``, ``~/get_state``,
+...).  ``configure`` opens the device (a failure is logged and answered FAILURE: the manager
+may retry); ``activate`` enables the valve, and the loop starts (the start-up waits below run
+only while active); ``deactivate`` drives it to 0 A and latches it there (the device keeps
+being read: every sample is published, its source SAFE, as an inactive ros2_control component
+is still read); ``activate`` again enables it; ``cleanup`` closes the device (nothing is read
+until ``configure`` again: the samples of the pause then come as after a late wake-up);
+``shutdown`` puts it in its safe state, closes it, and the process ends.  No current leaves
+the plant before ``activate``: a ``valve_command`` is refused (``rejected_inactive``) and
+nothing is applied.  ``autostart`` (default true): the node walks configure and activate
+itself (retrying configure until the device answers), so ``ros2 run`` and a launch file
+without a manager work as before; ``eha run`` sets it false and drives the transitions through
+the services (``eha_control.ros.monitor.PlantLifecycle``).  The lifecycle state is on
+``/diagnostics`` (``lifecycle_state``).
+
 Node-local parameters (besides the schema's ``eha_sim`` section): ``duration`` [s] (stop after
 ``round(duration * rate) + 1`` samples; 0 = until shut down), ``summary_file`` (JSON written
 when the run ends and at exit), ``wait_for_subscribers`` (``sim/ground_truth`` subscriptions
@@ -48,7 +64,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from eha_control.params.node_local import PLANT_EXTRAS, SAFETY_EXTRAS, Extra
 from eha_control.ros.parameters import (ConfigError, declare_extras, declare_schema,
@@ -71,9 +88,26 @@ EXTRAS = PLANT_EXTRAS
 _HANDSHAKE_PERIOD_S = 0.1
 _SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
 _ACK_WAIT_S = 2.0  #: at exit: longest wait for the readers' acknowledgement of the samples
+SUCCESS = TransitionCallbackReturn.SUCCESS
+FAILURE = TransitionCallbackReturn.FAILURE
+ERROR = TransitionCallbackReturn.ERROR
 
 
-class PlantNode(Node):
+def _transition(fn: Any) -> Any:
+    """A lifecycle callback that logs what it raises (rclpy turns an exception into ERROR
+    without a word) and answers ERROR: the node then goes through ``on_error``."""
+    def callback(self: PlantNode, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return fn(self, state)
+        except Exception as exc:  # noqa: BLE001 - reported, then the state machine's error path
+            self.get_logger().error(f'lifecycle {fn.__name__[3:]} from {state.label}: {exc!r}')
+            return ERROR
+    callback.__name__ = fn.__name__
+    callback.__doc__ = fn.__doc__
+    return callback
+
+
+class PlantNode(LifecycleNode):
     """The plant side on the contract around one ``Driver`` (see the module doc)."""
 
     kind = 'plant'  #: for the start-up log line
@@ -135,6 +169,12 @@ class PlantNode(Node):
         self._obs_rows: list[Reading] = []  #: observation samples waiting for their message
         self.started = False
         self.driver_open = False
+        self.active = False  #: lifecycle 'active': the valve may carry current
+        self._autostart = bool(x['autostart'])  #: still to walk configure -> activate itself
+        # no current before activate: the device is safe from the start (the UDP driver's
+        # first frames, in configure, carry ENABLE = 0)
+        self.driver.safe()
+        self._guard_change_state()
         self.handshake = self.lockstep
         self._summary_written = False
         self._last_reading: Reading | None = None
@@ -159,7 +199,8 @@ class PlantNode(Node):
             f'{"lockstep" if self.lockstep else "realtime"} at {v["rate_hz"]:g} Hz, '
             f'{batch} samples per message, command deadline {delay} samples, '
             f'{self.describe()}, '
-            f'{"until shut down" if not n_samples else f"{n_samples} samples"}; safety: '
+            f'{"until shut down" if not n_samples else f"{n_samples} samples"}; '
+            f'lifecycle: {"autostart" if self._autostart else "waits for configure"}; safety: '
             f'|u| <= {v["i_max"]:g} A, position [{x["position_min"]:g}, '
             f'{x["position_max"]:g}] m, |velocity| <= {x["velocity_limit"]:g} m/s, '
             + ('watchdog off (lockstep)' if self.lockstep else
@@ -278,8 +319,9 @@ class PlantNode(Node):
         if faulty is not None or bad:
             return readings
         if self.safety.fault_text is not None and self.safety.clear_fault(time.monotonic_ns()):
-            self.driver.enable()
-            self.get_logger().info('driver healthy again: commands are applied again')
+            self._enable()
+            self.get_logger().info('driver healthy again: commands are applied again'
+                                   + ('' if self.active else ' once active'))
         return readings
 
     def _on_estop(self, msg: Any) -> None:
@@ -297,26 +339,140 @@ class PlantNode(Node):
         ok, text = self.safety.reset_estop()
         response.success, response.message = ok, text
         if ok:
-            if not self.safety.holding:
-                self.driver.enable()
+            self._enable()
             self.get_logger().info(f'estop_reset: {text}')
         else:
             self.get_logger().warning(f'estop_reset: {text}')
         return response
 
+    # -- lifecycle ----------------------------------------------------------------------
+    @property
+    def lifecycle_state(self) -> str:
+        """The lifecycle state's label ('unconfigured', 'inactive', 'active', 'finalized',
+        or a transition state while one runs)."""
+        return str(self._state_machine.current_state[1])
+
+    def _guard_change_state(self) -> None:
+        """``~/change_state`` for a transition the current state does not have answers
+        ``success: false`` (as rclcpp does).  rclpy 7.1.6 raises out of the service callback
+        instead: no answer (``ros2 lifecycle set`` waits for ever), and the exception leaves
+        the executor's ``spin_once``, which would end the node."""
+        srv = getattr(self, '_service_change_state', None)
+        if srv is None:
+            return
+        inner = srv.callback
+
+        def change_state(request: Any, response: Any) -> Any:
+            state = self.lifecycle_state
+            try:
+                return inner(request, response)
+            except _rclpy.RCLError as exc:
+                t = request.transition
+                self.get_logger().warning(f'change_state {t.label or t.id} refused in state '
+                                          f'{state}: {exc}')
+                response.success = False
+                return response
+        srv.callback = change_state
+
+    def _enable(self) -> None:
+        """The valve carries current again, if nothing holds it safe: active, no e-stop
+        latched, no driver fault."""
+        if self.active and not self.safety.holding:
+            self.driver.enable()
+
+    def _autostep(self) -> bool:
+        """``autostart``: configure (retried at the wait timer's pace until the device
+        answers), then activate; True once active (then a manager owns the transitions)."""
+        if self.lifecycle_state == 'unconfigured' and self.trigger_configure() != SUCCESS:
+            return False
+        if self.lifecycle_state == 'inactive':
+            self.trigger_activate()
+        if self.lifecycle_state != 'active':
+            return False
+        self._autostart = False
+        return True
+
+    @_transition
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Open the device (the UDP link, for a driver); the valve stays at 0 A."""
+        try:
+            self.driver.open()
+        except DriverError as exc:
+            self._fault('open', exc)
+            return FAILURE
+        self.driver.safe()
+        self.driver_open = True
+        if self.safety.fault_text is not None:
+            self.safety.fault_text = None
+            self.get_logger().info(f'{self.describe()}: device answers now')
+        self.get_logger().info(f'configured ({state.label} -> inactive): device open, 0 A '
+                               'until activate')
+        if self.started and self.lockstep:  # reopened after a cleanup: resume reading
+            self._advance_lockstep()
+        self._publish_diagnostics()
+        return SUCCESS
+
+    @_transition
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Enable the valve; the loop starts (or goes on) and commands are applied."""
+        self.active = True
+        self._enable()
+        held = f' (held at 0 A: {self.safety.state()})' if self.safety.holding else ''
+        self.get_logger().info(f'active: the valve is enabled{held}'
+                               + ('' if self.started else '; the loop starts once its readers '
+                                  'are there'))
+        self._publish_diagnostics()
+        return SUCCESS
+
+    @_transition
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """0 A, latched until activate; the device is still read (samples SAFE)."""
+        self._make_safe()
+        self.get_logger().info('inactive: 0 A, latched until activate; commands are refused')
+        self._publish_diagnostics()
+        return SUCCESS
+
+    @_transition
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the device (nothing is read until configure)."""
+        self._make_safe(close=True)
+        self.get_logger().info('cleaned up: device closed')
+        self._publish_diagnostics()
+        return SUCCESS
+
+    @_transition
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Safe, closed, and the process ends (``finished``: the summary is written at exit
+        if the run had started)."""
+        self._make_safe(close=True)
+        self.get_logger().info(f'shut down from {state.label}: 0 A, device closed; exiting')
+        self.finished = True
+        return SUCCESS
+
+    @_transition
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """A transition raised: safe, closed, back to unconfigured."""
+        self._make_safe(close=True)
+        self.get_logger().error(f'lifecycle error in {state.label}: 0 A, device closed, '
+                                'unconfigured')
+        return SUCCESS
+
+    def _make_safe(self, *, close: bool = False) -> None:
+        """Not active: 0 A latched (the node's horizon buffer and the driver); ``close``: the
+        device closed too."""
+        self.active = False
+        self.device.disable()
+        self.driver.safe()
+        if close and self.driver_open:
+            self.driver_open = False
+            self.driver.close()
+
     # -- start-up -----------------------------------------------------------------------
     def _check_start(self) -> None:
-        if not self.driver_open:  # reach the device first; retried here until it answers
-            try:
-                self.driver.open()
-            except DriverError as exc:
-                self._fault('open', exc)
-                return
-            self.driver_open = True
-            if self.safety.fault_text is not None:
-                self.safety.fault_text = None
-                self.driver.enable()
-                self.get_logger().info(f'{self.describe()}: device answers now')
+        if self._autostart and not self._autostep():
+            return
+        if not self.active or not self.driver_open:
+            return
         now = time.monotonic()
         if not self._loop_ready():
             self._ready_since = None
@@ -378,7 +534,7 @@ class PlantNode(Node):
 
     # -- the loop -----------------------------------------------------------------------
     def _on_tick(self) -> None:
-        if self.finished or self.loop.done:
+        if self.finished or self.loop.done or not self.driver_open:
             return
         now = time.monotonic_ns()
         self.epoch_mono = self.sample_clock()
@@ -504,7 +660,11 @@ class PlantNode(Node):
             self._reject('malformed', repr(exc))
             return
         if not self.started:
-            self._reject('before_start', f'answers {answered} ns before the first sample')
+            if self.active:
+                self._reject('before_start', f'answers {answered} ns before the first sample')
+            else:
+                self._reject('inactive', f'lifecycle state {self.lifecycle_state}: no current '
+                             'before activate')
             return
         now_sample = (None if self.lockstep else
                       self.loop.stamp((rx - self.epoch_mono) // self.dt_ns))
@@ -521,7 +681,12 @@ class PlantNode(Node):
         if self.loop.session_changes != self._session_changes:
             self._session_changed()
         self._last_rx_ns = rx
-        currents = self.safety.admit(horizon.currents)
+        if not self.active:  # (admitted to the loop: lockstep goes on, every sample SAFE)
+            self._reject('inactive', f'lifecycle state {self.lifecycle_state}: 0 A latched '
+                         'until activate')
+            currents = None
+        else:
+            currents = self.safety.admit(horizon.currents)
         if currents is not None:
             try:
                 self.driver.send(type(horizon)(horizon.answered, horizon.first,
@@ -533,7 +698,8 @@ class PlantNode(Node):
                 self.handshake = False
                 if self._hs_timer is not None:
                     self._hs_timer.cancel()
-            self._advance_lockstep()
+            if self.driver_open:
+                self._advance_lockstep()
 
     _session_changes = 0
 
@@ -552,7 +718,8 @@ class PlantNode(Node):
     # -- reporting ----------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
         """The run's figures: samples, sources, commands, RTT, safety (the summary file)."""
-        out = {'mode': 'lockstep' if self.lockstep else 'realtime'}
+        out = {'mode': 'lockstep' if self.lockstep else 'realtime',
+               'lifecycle_state': self.lifecycle_state}
         out.update(self.loop.summary())
         out.update(self.device_summary())
         out.update({
@@ -622,6 +789,8 @@ class PlantNode(Node):
 
         s = self.summary()
         message = 'done' if s['done'] else ('running' if self.started else 'waiting')
+        if not self.active and not s['done']:
+            message = f'{s["lifecycle_state"]}: 0 A'
         arr = diagnostic_array(self, message, s, ok=not s.get('samples_uncovered'))
         st = arr.status[0]
         state = self.safety.state()
