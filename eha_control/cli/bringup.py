@@ -115,6 +115,7 @@ RUN_OWNED = {
     'eha_controller.wait_for_readers': 'it counts the recorder (start-up handshake)',
     'eha_reference.wait_for_readers': 'it counts the recorder (start-up handshake)',
     'eha_sim.use_sim_time': 'use --mode',
+    'eha_sim.autostart': "it drives the plant's lifecycle (configure, activate) itself",
     'eha_controller.use_sim_time': 'use --mode',
     'eha_reference.use_sim_time': 'use --mode',
 }
@@ -137,7 +138,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
                   summary_file: Path, monitors: int = 1, record: Path | None = None,
                   params_file: Path | None = None, plant: str = 'sim',
                   device_port: int = 47800, one_process: bool = False,
-                  realtime_priority: int = 0, expect_samples: int = 0) -> list[ProcessSpec]:
+                  realtime_priority: int = 0, expect_samples: int = 0,
+                  managed: bool = False) -> list[ProcessSpec]:
     """The node processes; ``overrides`` are the values given on the command line.
 
     ``plant='emulator'``: the plant side is the UDP driver node (named ``eha_sim``, so the
@@ -149,7 +151,10 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
 
     ``one_process``: the three nodes run in one ``eha_composed`` process (one executor;
     ``eha_sim.ros.composed``); its command line carries every node's ``-p node:name:=``
-    values, which rcl hands to the node of that name.  The plant must be the sim."""
+    values, which rcl hands to the node of that name.  The plant must be the sim.
+
+    ``managed``: the plant starts with ``autostart: false`` and waits in 'unconfigured' for
+    a lifecycle manager (``eha run``'s, ``eha_control.ros.monitor.PlantLifecycle``)."""
     if one_process and plant != 'sim':
         msg = f'one_process needs the simulated plant, not {plant!r}'
         raise ValueError(msg)
@@ -202,6 +207,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     sim.ros_args += ros_arg('eha_sim', 'duration', float(duration))
     sim.ros_args += ros_arg('eha_sim', 'summary_file', str(summary_file))
     sim.ros_args += ros_arg('eha_sim', 'wait_for_subscribers', watchers)
+    if managed:
+        sim.ros_args += ros_arg('eha_sim', 'autostart', False)
     if plant == 'emulator':  # --- the device emulator (issue 5): not a ROS node, first
         sim.ros_args += ros_arg('eha_sim', 'device_port', device_port)
         # the emulator is a Python process on a shared machine, not real-time firmware:

@@ -9,6 +9,11 @@ with ``--no-record`` from the monitor's samples; ``--json``: the keys of ``eha s
 plus the live loop's: samples planned/published/fresh/buffered/uncovered, RTT percentiles,
 ``first_sample_s``, CPU per process and in total).
 
+The plant is a lifecycle node started with ``autostart: false``: ``eha run`` configures and
+activates it itself through its ``change_state`` service, from the monitor's thread
+(``eha_control.ros.monitor.PlantLifecycle``; the progress lines show each transition), and
+deactivates it (0 A) before stopping a run that did not finish.
+
 ``--only plant|control`` starts one side, for two hosts (``docs/two_hosts.md``): the plant
 (the sim, or ``--plant emulator``'s driver and emulator) or the control side (controller,
 reference, recorder unless ``--no-record``).  Each side prints the same progress and summary as
@@ -215,7 +220,7 @@ def launch(plan: RunPlan, launcher: Launcher) -> tuple[dict[str, Proc], dict[str
                           record=plan.bag, params_file=plan.params_file, plant=opts.plant,
                           device_port=free_udp_port(), one_process=opts.one_process,
                           realtime_priority=0 if plan.lockstep else opts.realtime_priority,
-                          expect_samples=plan.planned)
+                          expect_samples=plan.planned, managed=only != 'control')
     specs = side_specs(specs, only)
     launcher.warm_up(s.module for s in specs)
     gc.collect()
@@ -269,6 +274,9 @@ def supervise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor,
                           'keep running until the end of the run', file=err)
             if sup.died.keys() & PLANT_PROCESSES or len(sup.died) == len(procs):
                 break  # no plant, no samples
+            if monitor.lifecycle is not None:
+                for text in monitor.lifecycle.take_events():
+                    print(f'eha run: lifecycle: {text}', file=err)
             count = monitor.samples_published()
             if count and sup.t_first is None:
                 sup.t_first = now
@@ -484,9 +492,10 @@ def main(argv: list[str] | None = None) -> int:
         procs, logs = launch(plan, launcher)
         # the monitor after the launch: its DDS participant starts threads, and the node
         # processes are forked from this one (it starts while they build their nodes)
+        only = getattr(opts, 'only', None)
         monitor = Monitor(plan.domain, plan.rate,
-                          series=plan.bag is None and getattr(opts, 'only', None) != 'plant',
-                          handshake=True)
+                          series=plan.bag is None and only != 'plant', handshake=True,
+                          manage=None if only == 'control' else 'eha_sim')
         gc.collect()
         gc.freeze()  # the monitor thread shares this interpreter: no multi-ms full collections
         sup = supervise(plan, procs, monitor, t_start)
@@ -497,6 +506,13 @@ def main(argv: list[str] | None = None) -> int:
         # here, the recorder once it drained), so the plant's wait for their acknowledgement
         # of its last samples ends with them, not at its writers' next heartbeat
         drained = sup.status == 'complete' and sup.caught_up and monitor is not None
+        if (sup.status != 'complete' and monitor is not None and monitor.lifecycle is not None
+                and monitor.lifecycle.state == 'active'):
+            # an unfinished run: 0 A first, latched, then the processes go (a finished one
+            # is safe already: the plant's own exit)
+            ok = monitor.lifecycle.deactivate()
+            print('eha run: lifecycle: eha_sim '
+                  + ('deactivated (0 A)' if ok else 'did not answer deactivate'), file=err)
         if drained:
             monitor.close()
         stop_processes(procs, finished=sup.status == 'complete', readers_done=drained)

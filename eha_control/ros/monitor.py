@@ -6,6 +6,10 @@ The monitor takes no per-sample subscription.  It always reads the plant's ``/di
 ``controller_state`` (messages of samples, raw CDR) by sample stamp for the run's metrics;
 with a bag, the metrics come from the bag's report instead, and the monitor costs the loop
 almost nothing.
+
+With ``manage`` (the plant's node name; ``eha run`` starts the plant with ``autostart: false``)
+it is also the plant's lifecycle manager (``PlantLifecycle``): configure, then activate,
+through the plant's real ``change_state`` service, as ``ros2 lifecycle set`` would.
 """
 
 from __future__ import annotations
@@ -18,14 +22,14 @@ from typing import Any
 from eha_msgs_py import cdr
 from eha_msgs_py import contract
 
-__all__ = ['Monitor']
+__all__ = ['Monitor', 'PlantLifecycle']
 
 
 class Monitor:
     """A node in its own context and thread (see the module doc)."""
 
     def __init__(self, domain: int, rate_hz: float, *, series: bool,
-                 handshake: bool = False) -> None:
+                 handshake: bool = False, manage: str | None = None) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
@@ -74,6 +78,8 @@ class Monitor:
                 self._truth_sub = self._subscribe_truth()
             else:
                 self._arm_timer = self.node.create_timer(0.02, self._arm)
+        #: the plant's lifecycle manager (its client and timer exist before the executor)
+        self.lifecycle = PlantLifecycle(self.node, manage) if manage else None
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = False
@@ -216,3 +222,87 @@ class Monitor:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+
+
+class PlantLifecycle:
+    """``eha run``'s lifecycle manager of the plant: configure, then activate, through the
+    plant's ``<node>/change_state`` service (``lifecycle_msgs/srv/ChangeState``).
+
+    It runs in the monitor's executor thread, with no fixed wait: a 10 ms timer sends
+    configure once the service is there, sends activate once configure has answered, and
+    stops once the plant is active; a configure that fails (a device that does not answer
+    yet) is sent again.  ``events`` holds what happened, for ``eha run``'s progress lines;
+    ``deactivate`` (from another thread) asks for 0 A before ``eha run`` stops an unfinished
+    run.
+    """
+
+    PERIOD_S = 0.01
+
+    def __init__(self, node: Any, plant: str) -> None:
+        from lifecycle_msgs.srv import ChangeState
+
+        self.node = node
+        self.plant = plant
+        self._srv = ChangeState
+        self.client = node.create_client(ChangeState, f'{plant}/change_state')
+        self.state = 'unconfigured'  #: as far as the answers tell
+        self.failures = 0  #: configure answered FAILURE (retried)
+        self.events: list[str] = []  #: transitions done (appended; read by eha run)
+        self._t0 = time.monotonic()
+        self._step: tuple[str, Any] | None = None  #: (transition, future) in flight
+        self._lock = threading.Lock()
+        self._timer = node.create_timer(self.PERIOD_S, self._poll)
+
+    def _send(self, transition: str) -> Any:
+        from lifecycle_msgs.msg import Transition
+
+        req = self._srv.Request(transition=Transition(label=transition))
+        return self.client.call_async(req)
+
+    def _note(self, text: str) -> None:
+        with self._lock:
+            self.events.append(f'{self.plant} {text} ({time.monotonic() - self._t0:.2f} s)')
+
+    def _poll(self) -> None:
+        if self._step is None:
+            if self.state == 'active' or not self.client.service_is_ready():
+                return
+            transition = 'configure' if self.state == 'unconfigured' else 'activate'
+            self._step = (transition, self._send(transition))
+            return
+        transition, fut = self._step
+        if not fut.done():
+            return
+        self._step = None
+        res = fut.result()
+        if res is not None and res.success:
+            self.state = 'inactive' if transition == 'configure' else 'active'
+            self._note('configured' if transition == 'configure' else 'active')
+            if self.state == 'active':
+                self._timer.cancel()
+        else:
+            self.failures += 1
+            if self.failures in (1, 10) or self.failures % 100 == 0:
+                self._note(f'{transition} failed ({self.failures}x so far; retrying: see its '
+                           'log)')
+
+    def take_events(self) -> list[str]:
+        """The events since the last call."""
+        with self._lock:
+            out, self.events = self.events, []
+        return out
+
+    def deactivate(self, timeout_s: float = 1.0) -> bool:
+        """Ask an active plant for 0 A (deactivate); True if it answered success.  Safe from
+        another thread while the monitor spins."""
+        if self.state != 'active' or not self.client.service_is_ready():
+            return False
+        fut = self._send('deactivate')
+        end = time.monotonic() + timeout_s
+        while not fut.done() and time.monotonic() < end:
+            time.sleep(0.01)
+        res = fut.result() if fut.done() else None
+        ok = bool(res is not None and res.success)
+        if ok:
+            self.state = 'inactive'
+        return ok
