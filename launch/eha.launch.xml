@@ -13,6 +13,8 @@
   <arg name="bag" default="" description="bag folder to create (must not exist); '': bags/eha_UTC-time"/>
   <arg name="duration" default="0.0"
        description="run length [s]; the plant node exits after it; 0.0: until shut down"/>
+  <arg name="autostart" default="true"
+       description="the plant's lifecycle: true = it configures and activates itself; false = ros2 lifecycle set /eha_sim configure, activate"/>
   <arg name="device_host" default="127.0.0.1" description="plant:=driver: the actuator's address"/>
   <arg name="device_port" default="47800" description="plant:=driver: the actuator's UDP port"/>
 
@@ -25,6 +27,7 @@
     <arg name="wait_for_subscribers" value="$(eval '1 if \'$(var record)\' == \'true\' else 0')"/>
     <arg name="device_host" value="$(var device_host)"/>
     <arg name="device_port" value="$(var device_port)"/>
+    <arg name="autostart" value="$(var autostart)"/>
   </include>
 
   <include file="$(dirname)/control.launch.xml">

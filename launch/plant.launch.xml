@@ -6,7 +6,14 @@
 
      and control.launch.xml on the other host (docs/two_hosts.md).  The node is named eha_sim
      either way, so the params file's eha_sim section reaches it.  Floats need their decimal
-     point on the command line too (duration:=5.0). -->
+     point on the command line too (duration:=5.0).
+
+     The node is a lifecycle node.  autostart:=true (the default) configures and activates it
+     by itself, so this file needs no lifecycle manager; autostart:=false leaves it
+     unconfigured, to be driven by a manager or by hand (docs/two_hosts.md, "Lifecycle"):
+
+       ros2 lifecycle set /eha_sim configure
+       ros2 lifecycle set /eha_sim activate -->
 <launch>
   <arg name="params_file" default="$(find-pkg-share eha_joint)/config/eha.yaml"
        description="one params file for every node (a section per node)"/>
@@ -19,6 +26,8 @@
   <arg name="wait_for_subscribers" default="0"
        description="sim/ground_truth subscriptions to wait for before sample 0 (1: the control side's recorder)"/>
   <arg name="realtime_priority" default="0" description="SCHED_FIFO priority (1-98); 0: off"/>
+  <arg name="autostart" default="true"
+       description="lifecycle: true = configure and activate by itself; false = wait for ros2 lifecycle set /eha_sim configure, activate"/>
   <arg name="device_host" default="127.0.0.1" description="plant:=driver: the actuator's address"/>
   <arg name="device_port" default="47800" description="plant:=driver: the actuator's UDP port"/>
 
@@ -30,6 +39,7 @@
     <param name="summary_file" value="$(var summary_file)"/>
     <param name="wait_for_subscribers" value="$(var wait_for_subscribers)"/>
     <param name="realtime_priority" value="$(var realtime_priority)"/>
+    <param name="autostart" value="$(var autostart)"/>
   </node>
 
   <!-- a real actuator: realtime only (no use_sim_time) -->
@@ -42,5 +52,6 @@
     <param name="realtime_priority" value="$(var realtime_priority)"/>
     <param name="device_host" value="$(var device_host)"/>
     <param name="device_port" value="$(var device_port)"/>
+    <param name="autostart" value="$(var autostart)"/>
   </node>
 </launch>
