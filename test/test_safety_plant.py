@@ -48,7 +48,9 @@ def fuzz_messages(latest_ns):
         ('unknown joint', _horizon(latest_ns, ['other_joint'], u)),
         ('no names', _horizon(latest_ns, [], u)),
         ('future', _horizon(latest_ns + 1000 * DT_NS, [JOINT], u)),
-        ('near future', _horizon(latest_ns + 50 * DT_NS, [JOINT], u)),
+        # (ahead of any sample the plant can have published by the time it arrives, even
+        # when this process lags the plant by a loaded machine's 250 ms)
+        ('near future', _horizon(latest_ns + 250 * DT_NS, [JOINT], u)),
         ('far past', _horizon(latest_ns - 10_000_000_000, [JOINT], u)),
         ('stale', _horizon(latest_ns - 100 * DT_NS, [JOINT], u)),
         ('off grid', _horizon(latest_ns + 1, [JOINT], u)),
