@@ -272,6 +272,137 @@ def measure_pure_processes(n: int = PURE_PROCESSES) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------
 # executor probe: ping (1 kHz timer -> 'bench_ping', RTT from 'bench_pong') and pong (echo)
+def _probe_messages(batch: int) -> tuple[Any, Any]:
+    """(message type, ``make(k)``: a new message carrying the sequence number ``k``, built as
+    a node builds one) for ``batch`` samples per message."""
+    from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    def make(k: float) -> Any:
+        if batch == 1:
+            m = JointState()
+            m.name = ['eha_joint']
+            m.position, m.velocity, m.effort = [k], [0.0], [0.0]
+            return m
+        m = JointTrajectory()
+        m.joint_names = ['eha_joint']
+        pts = []
+        for i in range(batch):
+            pt = JointTrajectoryPoint()
+            pt.positions, pt.velocities, pt.effort = [k if i == 0 else 0.0], [0.0], [0.0]
+            pt.time_from_start.nanosec = i * 1_000_000
+            pts.append(pt)
+        m.points = pts
+        return m
+
+    return (JointState if batch == 1 else JointTrajectory), make
+
+
+class _Probe:
+    """One side of the executor probe (``eha bench --probe ping|pong``): pong echoes every
+    message; ping publishes one on a timer, times the replies and ends with a stop message."""
+
+    def __init__(self, node: Any, opts: argparse.Namespace, done: Any) -> None:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        self.node, self.opts, self.done = node, opts, done
+        self.batch = opts.batch
+        self.mtype, self.make = _probe_messages(self.batch)
+        self.rate = opts.rate / self.batch  # messages per second
+        self.qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.out: dict[str, Any] = {'role': opts.role, 'executor': opts.executor}
+        self.st: dict[str, Any] = {'n': 0, 'k': 0, 'started': False, 'c0': 0.0, 'w0': 0,
+                                   'w1': 0, 'since': None}
+        self.sent: dict[int, int] = {}
+        self.rtts: list[int] = []
+        #: receipt times of the replies: a gap longer than the loop's command_timeout is
+        #: what trips the plant's watchdog (its newest horizon ages out before the next)
+        self.replies: list[int] = []
+        if opts.role == 'pong':
+            self.pub = node.create_publisher(self.mtype, 'bench_pong', self.qos)
+            node.create_subscription(self.mtype, 'bench_ping', self.on_ping, self.qos)
+        else:
+            self.pub = node.create_publisher(self.mtype, 'bench_ping', self.qos)
+            self.sub = node.create_subscription(self.mtype, 'bench_pong', self.on_pong,
+                                                self.qos)
+            node.create_timer(1.0 / self.rate, self.tick)
+
+    def seq(self, m: Any) -> float:
+        return m.position[0] if self.batch == 1 else m.points[0].positions[0]
+
+    def on_ping(self, msg: Any) -> None:
+        st = self.st
+        self.pub.publish(msg)
+        st['n'] += 1
+        if st['n'] == 1:
+            st['c0'], st['w0'] = time.process_time(), time.monotonic_ns()
+        if self.seq(msg) < 0.0:  # the stop message
+            self.out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
+                                       / max(1e-9, (time.monotonic_ns() - st['w0']) * 1e-9))
+            self.out['received'] = st['n']
+            self.done.set_result(True)
+
+    def on_pong(self, m: Any) -> None:
+        t = self.sent.pop(int(self.seq(m)), None)
+        if t is not None:
+            now = time.monotonic_ns()
+            self.rtts.append(now - t)
+            self.replies.append(now)
+
+    def _matched(self) -> bool:
+        """The other side matched (and 0.3 s passed for its matching to settle)."""
+        st = self.st
+        if self.pub.get_subscription_count() < 1 or self.sub.get_publisher_count() < 1:
+            st['since'] = None
+            return False
+        now = time.monotonic()
+        if st['since'] is None:
+            st['since'] = now
+        return now - st['since'] >= 0.3
+
+    def tick(self) -> None:
+        st = self.st
+        if not st['started']:
+            if not self._matched():
+                return
+            st['started'] = True
+            st['c0'], st['w0'] = time.process_time(), time.monotonic_ns()
+        k = st['k']
+        if k >= round(self.opts.duration * self.rate):
+            if not st['w1']:
+                st['w1'], st['c1'] = time.monotonic_ns(), time.process_time()
+                self.pub.publish(self.make(-1.0))
+                st['stop_at'] = time.monotonic()
+            elif time.monotonic() - st['stop_at'] > 0.2 and not self.done.done():
+                self.done.set_result(True)
+            return
+        m = self.make(float(k))  # a new message each time, as a node builds one
+        self.sent[k] = time.monotonic_ns()
+        self.pub.publish(m)
+        st['k'] = k + 1
+
+    def result(self) -> dict[str, Any]:
+        """What the ping side measured (the pong side: its CPU and count)."""
+        out, st = self.out, self.st
+        if self.opts.role != 'ping' or not st.get('w1'):
+            return out
+        wall = (st['w1'] - st['w0']) * 1e-9
+        out['sent'] = st['k']
+        out['rate_hz'] = (st['k'] - 1) / wall if wall > 0 else None  # messages/s
+        out['cpu_percent'] = 100.0 * (st['c1'] - st['c0']) / wall if wall > 0 else None
+        out['returned'] = len(self.rtts)
+        p = _percentiles_us(self.rtts)
+        out['rtt_p50_us'], out['rtt_p99_us'] = p['p50'], p['p99']
+        out['rtt_max_us'] = max(self.rtts) * 1e-3 if self.rtts else None
+        gaps = [b - a for a, b in zip(self.replies, self.replies[1:])]
+        out['reply_gap_max_us'] = max(gaps) * 1e-3 if gaps else None
+        # reply gaps longer than these (the default loop's plant trips its watchdog when no
+        # command arrives for command_timeout = 10 ms: docs/performance.md)
+        out['reply_gaps_over_ms'] = {str(ms): sum(g > ms * 1_000_000 for g in gaps)
+                                     for ms in (7, 10, 15)}
+        return out
+
+
 def _probe_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog='eha bench --probe')
     ap.add_argument('role', choices=('ping', 'pong'))
@@ -287,110 +418,13 @@ def _probe_main(argv: list[str]) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.signals import SignalHandlerOptions
     from rclpy.task import Future
-    from sensor_msgs.msg import JointState
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-    batch = opts.batch
-    mtype: Any = JointState if batch == 1 else JointTrajectory
-    rate = opts.rate / batch  # messages per second
-
-    def seq(m: Any) -> float:
-        return m.position[0] if batch == 1 else m.points[0].positions[0]
-
-    def is_stop(m: Any) -> bool:
-        return seq(m) < 0.0
 
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(f'eha_bench_{opts.role}')
-    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     done = Future()
-    out: dict[str, Any] = {'role': opts.role, 'executor': opts.executor}
-    mono = time.monotonic_ns
-    if opts.role == 'pong':
-        pub = node.create_publisher(mtype, 'bench_pong', qos)
-        st = {'n': 0, 'c0': 0.0, 'w0': 0, 'last': 0}
-
-        def on_ping(msg: Any) -> None:
-            pub.publish(msg)
-            st['n'] += 1
-            if st['n'] == 1:
-                st['c0'], st['w0'] = time.process_time(), mono()
-            st['last'] = mono()
-            if is_stop(msg):
-                out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
-                                      / max(1e-9, (mono() - st['w0']) * 1e-9))
-                out['received'] = st['n']
-                done.set_result(True)
-
-        node.create_subscription(mtype, 'bench_ping', on_ping, qos)
-    else:
-        pub = node.create_publisher(mtype, 'bench_ping', qos)
-
-        def make(k: float) -> Any:  # a new message each time, as a node builds one
-            if batch == 1:
-                m = JointState()
-                m.name = ['eha_joint']
-                m.position, m.velocity, m.effort = [k], [0.0], [0.0]
-                return m
-            m = JointTrajectory()
-            m.joint_names = ['eha_joint']
-            pts = []
-            for i in range(batch):
-                pt = JointTrajectoryPoint()
-                pt.positions, pt.velocities, pt.effort = [k if i == 0 else 0.0], [0.0], [0.0]
-                pt.time_from_start.nanosec = i * 1_000_000
-                pts.append(pt)
-            m.points = pts
-            return m
-
-        n_target = round(opts.duration * rate)
-        sent: dict[int, int] = {}
-        rtts: list[int] = []
-        #: receipt times of the replies: a gap longer than the loop's command_timeout is
-        #: what trips the plant's watchdog (its newest horizon ages out before the next)
-        replies: list[int] = []
-        st = {'k': 0, 'started': False, 'c0': 0.0, 'w0': 0, 'w1': 0, 'since': None}
-
-        def on_pong(m: Any) -> None:
-            k = int(seq(m))
-            t = sent.pop(k, None)
-            if t is not None:
-                now = mono()
-                rtts.append(now - t)
-                replies.append(now)
-
-        def tick() -> None:
-            if not st['started']:
-                if pub.get_subscription_count() < 1 or sub.get_publisher_count() < 1:
-                    st['since'] = None
-                    return
-                now = time.monotonic()
-                if st['since'] is None:
-                    st['since'] = now
-                if now - st['since'] < 0.3:  # let the other side's matching settle
-                    return
-                st['started'] = True
-                st['c0'], st['w0'] = time.process_time(), mono()
-            k = st['k']
-            if k >= n_target:
-                if not st['w1']:
-                    st['w1'] = mono()
-                    st['c1'] = time.process_time()
-                    pub.publish(make(-1.0))
-                    st['stop_at'] = time.monotonic()
-                elif time.monotonic() - st['stop_at'] > 0.2 and not done.done():
-                    done.set_result(True)
-                return
-            m = make(float(k))
-            sent[k] = mono()
-            pub.publish(m)
-            st['k'] = k + 1
-
-        sub = node.create_subscription(mtype, 'bench_pong', on_pong, qos)
-        node.create_timer(1.0 / rate, tick)
+    probe = _Probe(node, opts, done)
     ex: Any = SingleThreadedExecutor() if opts.executor == 'single' else EventsExecutor()
     ex.add_node(node)
     gc.collect()
@@ -401,23 +435,9 @@ def _probe_main(argv: list[str]) -> int:
             if opts.executor == 'events_future':
                 ex.spin_until_future_complete(done, timeout_sec=0.1)
             else:
-                ex.spin_once(timeout_sec=0.1)  # the loop the nodes use (ros_params.run_node)
+                ex.spin_once(timeout_sec=0.1)  # the loop the nodes use (runtime.run_node)
     finally:
-        if opts.role == 'ping' and st.get('w1'):
-            wall = (st['w1'] - st['w0']) * 1e-9
-            out['sent'] = st['k']
-            out['rate_hz'] = (st['k'] - 1) / wall if wall > 0 else None  # messages/s
-            out['cpu_percent'] = 100.0 * (st['c1'] - st['c0']) / wall if wall > 0 else None
-            out['returned'] = len(rtts)
-            p = _percentiles_us(rtts)
-            out['rtt_p50_us'], out['rtt_p99_us'] = p['p50'], p['p99']
-            out['rtt_max_us'] = max(rtts) * 1e-3 if rtts else None
-            gaps = [b - a for a, b in zip(replies, replies[1:])]
-            out['reply_gap_max_us'] = max(gaps) * 1e-3 if gaps else None
-            # reply gaps longer than these (the default loop's plant trips its watchdog when
-            # no command arrives for command_timeout = 10 ms: docs/performance.md)
-            out['reply_gaps_over_ms'] = {str(ms): sum(g > ms * 1_000_000 for g in gaps)
-                                         for ms in (7, 10, 15)}
+        out = probe.result()
         ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

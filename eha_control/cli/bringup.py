@@ -134,6 +134,46 @@ def ros_arg(node: str, name: str, value: Any) -> list[str]:
     return ['-p', f'{node}:{name}:={text}']
 
 
+def _recorder_spec(overrides: dict[str, dict[str, Any]], record: Path,
+                   params_file: Path | None, expect_samples: int,
+                   realtime_priority: int) -> ProcessSpec:
+    """``eha_recorder`` (``eha_control.cli.recording``) for a bag at ``record``."""
+    from eha_control.cli import recording
+
+    texts = [f"{n}.{k}={ros_arg(n, k, v)[1].split(':=', 1)[1]}"
+             for n in sorted(overrides) for k, v in sorted(overrides[n].items())]
+    return ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
+                       recording.RECORDER_MODULE,
+                       [*recording.recorder_args(record, params_file, texts, expect_samples,
+                                                 realtime_priority),
+                        *ros_arg(recording.RECORDER_NODE, 'defer_ground_truth', False)],
+                       subscribes_ground_truth=True, nice=RECORDER_NICE)
+
+
+def _emulator_spec(sim: ProcessSpec, overrides: dict[str, dict[str, Any]],
+                   device_port: int) -> ProcessSpec:
+    """``eha_emulator`` for ``plant='emulator'``: the device on ``device_port``, with the
+    plant section's model and device-safety values; the driver node (``sim``) told to reach
+    it there."""
+    sim.ros_args += ros_arg('eha_sim', 'device_port', device_port)
+    # the emulator is a Python process on a shared machine, not real-time firmware:
+    # allow it stalls of up to 50 ms before its silence counts as a device fault
+    sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
+    # the emulator stands for firmware on a device of its own, which this host's load
+    # does not stall: SCHED_FIFO where permitted (its log says; it takes ~10 % of a
+    # core and sleeps between messages, so it starves nobody)
+    emu = ['--port', str(device_port), '--realtime-priority', str(EMULATOR_PRIORITY)]
+    from eha_control.params.node_local import DEVICE_SAFETY
+
+    for name, value in sorted(overrides.get('eha_sim', {}).items()):
+        if name not in P.SCHEMA['eha_sim'] and name not in DEVICE_SAFETY:
+            continue  # node-local (run length, scheduling): the driver node's only
+        text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
+        emu += ['--set', f'eha_sim.{name}={text}']
+    return ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.device.emulator', emu,
+                       ros=False)
+
+
 def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, duration: float,
                   summary_file: Path, monitors: int = 1, record: Path | None = None,
                   params_file: Path | None = None, plant: str = 'sim',
@@ -177,22 +217,12 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
             s.ros_args += ros_arg(s.name, 'realtime_priority', realtime_priority)
         for name, value in sorted(overrides.get(s.name, {}).items()):
             s.ros_args += ros_arg(s.name, name, value)
-    # --- eha_recorder (issue 4, eha_control.cli.recording): one more process; the sim waits
-    # for its sim/ground_truth subscription, so the bag holds the run from sample 0.
+    # the recorder: one more process; the sim waits for its sim/ground_truth subscription,
+    # so the bag holds the run from sample 0
     if record is not None:
-        from eha_control.cli import recording
-
-        texts = [f"{n}.{k}={ros_arg(n, k, v)[1].split(':=', 1)[1]}"
-                 for n in sorted(overrides) for k, v in sorted(overrides[n].items())]
-        specs.append(ProcessSpec(recording.RECORDER_NODE, recording.RECORDER_EXECUTABLE,
-                                 recording.RECORDER_MODULE,
-                                 [*recording.recorder_args(record, params_file, texts,
-                                                           expect_samples, realtime_priority),
-                                  *ros_arg(recording.RECORDER_NODE, 'defer_ground_truth',
-                                           False)],
-                                 subscribes_ground_truth=True, nice=RECORDER_NICE))
+        specs.append(_recorder_spec(overrides, record, params_file, expect_samples,
+                                    realtime_priority))
         watchers += 1
-    # --- end eha_recorder
     sim = specs[0]
     # the controller answers no sample before the same observers see its controller_state
     ctrl = next(s for s in specs if s.name == 'eha_controller')
@@ -209,24 +239,8 @@ def process_specs(overrides: dict[str, dict[str, Any]], *, lockstep: bool, durat
     sim.ros_args += ros_arg('eha_sim', 'wait_for_subscribers', watchers)
     if managed:
         sim.ros_args += ros_arg('eha_sim', 'autostart', False)
-    if plant == 'emulator':  # --- the device emulator (issue 5): not a ROS node, first
-        sim.ros_args += ros_arg('eha_sim', 'device_port', device_port)
-        # the emulator is a Python process on a shared machine, not real-time firmware:
-        # allow it stalls of up to 50 ms before its silence counts as a device fault
-        sim.ros_args += ros_arg('eha_sim', 'sensor_timeout', 0.05)
-        # the emulator stands for firmware on a device of its own, which this host's load
-        # does not stall: SCHED_FIFO where permitted (its log says; it takes ~10 % of a
-        # core and sleeps between messages, so it starves nobody)
-        emu = ['--port', str(device_port), '--realtime-priority', str(EMULATOR_PRIORITY)]
-        from eha_control.params.node_local import DEVICE_SAFETY
-
-        for name, value in sorted(overrides.get('eha_sim', {}).items()):
-            if name not in P.SCHEMA['eha_sim'] and name not in DEVICE_SAFETY:
-                continue  # node-local (run length, scheduling): the driver node's only
-            text = ros_arg('eha_sim', name, value)[1].split(':=', 1)[1]
-            emu += ['--set', f'eha_sim.{name}={text}']
-        specs.insert(0, ProcessSpec('eha_emulator', 'eha_emulator', 'eha_sim.device.emulator', emu,
-                                    ros=False))
+    if plant == 'emulator':  # the device emulator: not a ROS node, first
+        specs.insert(0, _emulator_spec(sim, overrides, device_port))
     return specs
 
 

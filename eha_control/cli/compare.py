@@ -7,6 +7,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from eha_control.analysis.compare import RIPPLE_WINDOW_S, compare, figures, markdown, rows
 from eha_control.core.metrics import TRANSIENT_S
@@ -26,8 +27,9 @@ def _cases(text: str) -> list[int]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    from eha_control.cli.sim import add_common, apply_common
+def build_parser() -> argparse.ArgumentParser:
+    """``eha compare``'s options (the common ones of ``eha sim`` first)."""
+    from eha_control.cli.sim import add_common
 
     ap = argparse.ArgumentParser(
         prog='eha compare',
@@ -52,6 +54,32 @@ def main(argv: list[str] | None = None) -> int:
                     help='directory for the figures (default runs/compare)')
     ap.add_argument('--no-plot', action='store_true', help='skip the figures')
     ap.add_argument('--json', action='store_true', help='print one JSON object')
+    return ap
+
+
+def _print(args: argparse.Namespace, out: dict[str, Any], title: str,
+           plot_note: str | None) -> None:
+    """The result: one JSON object, or the markdown table with its legend."""
+    if args.json:
+        print(json.dumps(out))
+        return
+    print(f'{title}; {args.duration:g} s per run; mean ± std over seeds {out["seeds"]}')
+    print()
+    print(markdown(out['rows'], args.seeds))
+    print()
+    print(f'RMS/max over t >= {TRANSIENT_S} s; ripple = RMS of the signal minus its '
+          f'centred {RIPPLE_WINDOW_S * 1e3:g} ms moving average; {out["wall_s"]:.1f} s wall')
+    for p in out['figures']:
+        print(f'figure: {p}')
+    if plot_note:
+        print(plot_note)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``eha compare``: the rows on the same plant, noise and seeds; table and figures."""
+    from eha_control.cli.sim import apply_common
+
+    ap = build_parser()
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error(f'--seeds must be >= 1, got {args.seeds}')
@@ -94,25 +122,14 @@ def main(argv: list[str] | None = None) -> int:
     for r in results:
         r.pop('_trace', None)
     all_stable = all(r['stable'] for r in results)
-    if args.json:
-        print(json.dumps({
-            'params': path, 'rate_hz': rate, 'delay': delay,
-            'delay_comp': params['eha_controller']['delay_comp'],
-            'design': params['eha_controller']['design'], 'duration_s': args.duration,
-            'seeds': seeds, 'ripple_window_s': RIPPLE_WINDOW_S, 'transient_s': TRANSIENT_S,
-            'rows': results, 'figures': plots, 'wall_s': wall, 'all_stable': all_stable,
-        }))
-    else:
-        print(f'{title}; {args.duration:g} s per run; mean ± std over seeds {seeds}')
-        print()
-        print(markdown(results, args.seeds))
-        print()
-        print(f'RMS/max over t >= {TRANSIENT_S} s; ripple = RMS of the signal minus its '
-              f'centred {RIPPLE_WINDOW_S * 1e3:g} ms moving average; {wall:.1f} s wall')
-        for p in plots:
-            print(f'figure: {p}')
-        if plot_note:
-            print(plot_note)
+    out = {
+        'params': path, 'rate_hz': rate, 'delay': delay,
+        'delay_comp': params['eha_controller']['delay_comp'],
+        'design': params['eha_controller']['design'], 'duration_s': args.duration,
+        'seeds': seeds, 'ripple_window_s': RIPPLE_WINDOW_S, 'transient_s': TRANSIENT_S,
+        'rows': results, 'figures': plots, 'wall_s': wall, 'all_stable': all_stable,
+    }
+    _print(args, out, title, plot_note)
     return 0 if all_stable else 1
 
 

@@ -443,23 +443,9 @@ def _us(v: Any) -> str:
 
 
 # ---------------------------------------------------------------------------------- main
-def main(argv: list[str] | None = None) -> int:
-    """``eha run``: resolve, launch, supervise, summarise."""
-    opts = build_parser().parse_args(argv)
-    err = sys.stderr
-    try:
-        plan = resolve(opts)
-    except UsageError as exc:
-        print(f'eha run: {exc}', file=err)
-        return 2
-    t_start = time.monotonic()
-    for w in plan.warnings:
-        print(f'eha run: warning: {w}', file=err)
-    if getattr(opts, 'only', None):
-        why = _side_environment()
-        if why:
-            print(f'eha run: {why}', file=err)
-            return 2
+def _prepare(plan: RunPlan, opts: argparse.Namespace, err: Any) -> bool:
+    """The run's domain, log folder and summary file; its first progress line.  True if the
+    logs are the user's (``--log-dir``: kept)."""
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if not os.environ.get('ROS_DOMAIN_ID'):
         os.environ['ROS_DOMAIN_ID'] = str(choose_domain_id())
@@ -478,6 +464,39 @@ def main(argv: list[str] | None = None) -> int:
           f'{plan.params_file}, ROS_DOMAIN_ID={plan.domain}, logs {plan.log_dir}', file=err)
     if plan.bag is not None:
         print(f'eha run: recording to {plan.bag}', file=err)
+    return keep_logs
+
+
+def _print_final(status: str, result: dict[str, Any], err: Any) -> None:
+    """The run's last progress line: its samples by source, RMS, rate, RTT, CPU."""
+    rms = result.get('rms_e1_m')
+    print(f'eha run: {status}: {result.get("samples_published")} of '
+          f'{result["samples_planned"]} samples published ({result.get("samples_fresh")} fresh, '
+          f'{result.get("samples_buffered")} buffered, {result.get("samples_uncovered")} '
+          f'uncovered), RMS e1 {"-" if rms is None else f"{rms * 1e3:.4f} mm"}, rate '
+          f'{result.get("rate_hz") or 0:.1f} samples/s, RTT p50/p99 '
+          f'{_us(result.get("rtt_p50_s"))}/{_us(result.get("rtt_p99_s"))} us, CPU total '
+          f'{result.get("cpu_percent_total") or 0:.0f} %', file=err)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``eha run``: resolve, launch, supervise, summarise."""
+    opts = build_parser().parse_args(argv)
+    err = sys.stderr
+    try:
+        plan = resolve(opts)
+    except UsageError as exc:
+        print(f'eha run: {exc}', file=err)
+        return 2
+    t_start = time.monotonic()
+    for w in plan.warnings:
+        print(f'eha run: warning: {w}', file=err)
+    if getattr(opts, 'only', None):
+        why = _side_environment()
+        if why:
+            print(f'eha run: {why}', file=err)
+            return 2
+    keep_logs = _prepare(plan, opts, err)
 
     def on_term(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt  # SIGTERM/SIGHUP: stop the nodes as for Ctrl-C
@@ -531,14 +550,7 @@ def main(argv: list[str] | None = None) -> int:
               f'{log_tail(plan.log_dir / f"{n}.log")}', file=err)
     if opts.json:
         print(json.dumps(result, indent=1))
-    rms = result.get('rms_e1_m')
-    print(f'eha run: {sup.status}: {result.get("samples_published")} of '
-          f'{result["samples_planned"]} samples published ({result.get("samples_fresh")} fresh, '
-          f'{result.get("samples_buffered")} buffered, {result.get("samples_uncovered")} '
-          f'uncovered), RMS e1 {"-" if rms is None else f"{rms * 1e3:.4f} mm"}, rate '
-          f'{result.get("rate_hz") or 0:.1f} samples/s, RTT p50/p99 '
-          f'{_us(result.get("rtt_p50_s"))}/{_us(result.get("rtt_p99_s"))} us, CPU total '
-          f'{result.get("cpu_percent_total") or 0:.0f} %', file=err)
+    _print_final(sup.status, result, err)
     if sup.status == 'complete' and not failed and not keep_logs:
         shutil.rmtree(plan.log_dir, ignore_errors=True)
     if failed or sup.status in ('node failed', 'timeout', 'stalled', 'incomplete', 'no start'):

@@ -203,6 +203,52 @@ def _foreign(key: str, name: str, source: str) -> str:
                f' (its nodes: {", ".join(PACKAGE_NODES)})'))
 
 
+def _split_sections(doc: Any, source: str, foreign: list[str] | None
+                    ) -> tuple[list[tuple[str, tuple[str, ...], dict[Any, Any]]],
+                               list[tuple[str, dict[Any, Any]]]]:
+    """The file's sections: (shared ones with the nodes they apply to, each node's own); a
+    section of no node of this package raises, or is appended to ``foreign``."""
+    shared: list[tuple[str, tuple[str, ...], dict[Any, Any]]] = []
+    per_node: list[tuple[str, dict[Any, Any]]] = []
+    for key, values in _sections(doc, source):
+        name = _node_name(key)
+        if '*' in name:
+            users = tuple(n for n in PACKAGE_NODES if fnmatchcase(n, name))
+            if users:
+                shared.append((key, users, values))
+                continue
+        elif name in PACKAGE_NODES:
+            per_node.append((name, values))
+            continue
+        problem = _foreign(key, name, source)
+        if foreign is None:
+            raise ParamError(problem)
+        foreign.append(problem)
+    return shared, per_node
+
+
+def _apply_shared(out: dict[str, dict[str, Any]], key: str, users: tuple[str, ...],
+                  values: dict[Any, Any], source: str) -> None:
+    """A shared (wildcard) section: each value checked against, and given to, every node
+    whose schema has it (the driver: eha_sim's); the recorder checks its own parameters."""
+    schemas = {n: SECTION_OF.get(n, n) for n in users if SECTION_OF.get(n, n) in SCHEMA}
+    for name, value in values.items():
+        if name in ROS_STANDARD:
+            _check_standard(key, name, value, source)
+            continue
+        takers = [n for n, sec in schemas.items() if name in SCHEMA[sec]]
+        if not takers and schemas:
+            near = closest(name, {p for sec in schemas.values() for p in SCHEMA[sec]})
+            msg = (f'{source}: unknown shared parameter {key}.{name}'
+                   + (f' (did you mean {near}?)' if near else '')
+                   + f'; a shared value must be a parameter of {", ".join(schemas)}')
+            raise ParamError(msg)
+        for node in takers:
+            v = check(node, name, value, source)
+            if node in out:
+                out[node][name] = v
+
+
 def load_params(path: str | Path | None, *, foreign: list[str] | None = None,
                 node_local: bool = False) -> dict[str, dict[str, Any]]:
     """Load a ROS 2 params YAML into ``{node: {name: value}}`` over the defaults, validated.
@@ -236,41 +282,9 @@ def load_params(path: str | Path | None, *, foreign: list[str] | None = None,
     path = Path(path)
     source = str(path)
     doc = _read_yaml(path, source)
-    shared: list[tuple[str, tuple[str, ...], dict[Any, Any]]] = []
-    per_node: list[tuple[str, dict[Any, Any]]] = []
-    for key, values in _sections(doc, source):
-        name = _node_name(key)
-        if '*' in name:
-            users = tuple(n for n in PACKAGE_NODES if fnmatchcase(n, name))
-            if users:
-                shared.append((key, users, values))
-                continue
-        elif name in PACKAGE_NODES:
-            per_node.append((name, values))
-            continue
-        problem = _foreign(key, name, source)
-        if foreign is None:
-            raise ParamError(problem)
-        foreign.append(problem)
+    shared, per_node = _split_sections(doc, source, foreign)
     for key, users, values in shared:
-        # the schema each matching node is checked against (the driver: eha_sim's); the
-        # recorder checks its own parameters
-        schemas = {n: SECTION_OF.get(n, n) for n in users if SECTION_OF.get(n, n) in SCHEMA}
-        for name, value in values.items():
-            if name in ROS_STANDARD:
-                _check_standard(key, name, value, source)
-                continue
-            takers = [n for n, sec in schemas.items() if name in SCHEMA[sec]]
-            if not takers and schemas:
-                near = closest(name, {p for sec in schemas.values() for p in SCHEMA[sec]})
-                msg = (f'{source}: unknown shared parameter {key}.{name}'
-                       + (f' (did you mean {near}?)' if near else '')
-                       + f'; a shared value must be a parameter of {", ".join(schemas)}')
-                raise ParamError(msg)
-            for node in takers:
-                v = check(node, name, value, source)
-                if node in out:
-                    out[node][name] = v
+        _apply_shared(out, key, users, values, source)
     for node, values in per_node:  # each section checked whole; a later one wins
         schema = SCHEMA.get(SECTION_OF.get(node, node), {})  # eha_recorder: node-local only
         for name, value in values.items():

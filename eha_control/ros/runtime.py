@@ -117,6 +117,59 @@ def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None,
     return run_nodes([factory], args, logger_name)
 
 
+def _spin(nodes: list[Any], stop: list[int]) -> Any:
+    """One EventsExecutor for ``nodes``: real-time priority, the GC frozen, spin until a
+    stop signal, rclpy shutdown or a node that ``finished``; then each node's ``drain``.
+    Returns the executor (kept alive until the nodes are destroyed)."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+
+    executor = EventsExecutor()
+    for node in nodes:
+        executor.add_node(node)
+    applied = apply_realtime_priority(nodes, nodes[-1].get_logger())
+    for node in nodes:
+        node.realtime_priority_applied = applied
+    if os.environ.get('EHA_GC_FREEZE', '1') != '0':
+        # everything built so far (modules, node, messages) moves to the permanent
+        # generation: a full collection at 1 kHz then scans only what the loop creates,
+        # instead of a multi-millisecond pause that makes a tick late
+        gc.collect()
+        gc.freeze()
+    watch = [n for n in nodes if hasattr(n, 'finished')]  #: nodes that can end the run
+    while rclpy.ok() and not stop and not any(n.finished for n in watch):
+        executor.spin_once(timeout_sec=0.1)
+    for node in nodes:  # e.g. the recorder: what is already on its way goes in too
+        drain = getattr(node, 'drain', None)
+        if drain is not None:
+            drain(executor, stop)
+    return executor
+
+
+def _close(nodes: list[Any], old: dict[int, Any]) -> None:
+    """Each node's ``close`` and ``destroy_node`` (the last built first), rclpy shut down,
+    the stop signals ignored from here on."""
+    import signal
+
+    import rclpy
+
+    for node in reversed(nodes):
+        close = getattr(node, 'close', None)
+        try:
+            if close is not None:
+                close()
+        except KeyboardInterrupt:  # (a stop signal while closing: close the rest)
+            pass
+        node.destroy_node()
+    rclpy.try_shutdown()
+    # the process is done: a SIGINT/SIGTERM that arrives while the interpreter winds down
+    # (eha run stopping a node that has just finished) must not turn a clean exit into a
+    # death by signal.  (A handler of ours would not do: CPython resets Python-level
+    # handlers to SIG_DFL when it finalises; an ignored signal stays ignored.)
+    for sig in old:
+        signal.signal(sig, signal.SIG_IGN)
+
+
 def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | None = None,
               logger_name: str = 'eha') -> int:
     """``run_node`` for several nodes in one process: one context, one EventsExecutor.
@@ -132,7 +185,6 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
     # SIGINT/SIGTERM only set a flag that the spin loop checks: rclpy's default handling
@@ -161,25 +213,7 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
     try:
         for factory in factories:
             nodes.append(factory(args=args))
-        executor = EventsExecutor()
-        for node in nodes:
-            executor.add_node(node)
-        applied = apply_realtime_priority(nodes, nodes[-1].get_logger())
-        for node in nodes:
-            node.realtime_priority_applied = applied
-        if os.environ.get('EHA_GC_FREEZE', '1') != '0':
-            # everything built so far (modules, node, messages) moves to the permanent
-            # generation: a full collection at 1 kHz then scans only what the loop creates,
-            # instead of a multi-millisecond pause that makes a tick late
-            gc.collect()
-            gc.freeze()
-        watch = [n for n in nodes if hasattr(n, 'finished')]  #: nodes that can end the run
-        while rclpy.ok() and not stop and not any(n.finished for n in watch):
-            executor.spin_once(timeout_sec=0.1)
-        for node in nodes:  # e.g. the recorder: what is already on its way goes in too
-            drain = getattr(node, 'drain', None)
-            if drain is not None:
-                drain(executor, stop)
+        executor = _spin(nodes, stop)  # noqa: F841 - alive until the nodes are destroyed
         code = exit_code()
     except ConfigError as exc:
         rclpy.logging.get_logger(logger_name).fatal(f'invalid configuration: {exc}')
@@ -187,19 +221,5 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
     except (KeyboardInterrupt, ExternalShutdownException):
         code = exit_code()
     finally:
-        for node in reversed(nodes):
-            close = getattr(node, 'close', None)
-            try:
-                if close is not None:
-                    close()
-            except KeyboardInterrupt:  # (a stop signal while closing: close the rest)
-                pass
-            node.destroy_node()
-        rclpy.try_shutdown()
-        # the process is done: a SIGINT/SIGTERM that arrives while the interpreter winds down
-        # (eha run stopping a node that has just finished) must not turn a clean exit into a
-        # death by signal.  (A handler of ours would not do: CPython resets Python-level
-        # handlers to SIG_DFL when it finalises; an ignored signal stays ignored.)
-        for sig in old:
-            signal.signal(sig, signal.SIG_IGN)
+        _close(nodes, old)
     return code

@@ -129,23 +129,9 @@ class PlantNode(LifecycleNode):
         self.cfg = plant_config(v)
         self.area = self.cfg.params.A
         self._check_config(node_name)
-        self.safety = SafetyLayer(SafetyConfig(
-            i_max=v['i_max'], command_timeout_s=x['command_timeout'],
-            safe_current=x['safe_current'], position_min=x['position_min'],
-            position_max=x['position_max'], velocity_limit=x['velocity_limit'],
-            fault_holdoff_s=x['fault_holdoff'], watchdog=not self.lockstep))
-        self.dt_ns = round(1e9 / v['rate_hz'])
-        batch, delay = int(v['samples_per_message']), int(v['command_delay'])
-        duration = x['duration']
-        n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
-        self.timing = PlantTiming(self.dt_ns, batch, delay, n_samples,
-                                  max(1, round(x['max_command_age'] * 1e9 / self.dt_ns)),
-                                  session_timeout_ns=int(
-                                      (x['session_timeout'] or x['command_timeout']) * 1e9))
-        self.loop = PlantLoop(self.timing)
-        self.device = HorizonBuffer(
-            delay, batch, None if self.lockstep else int(x['command_timeout'] * 1e9),
-            uncovered=x['safe_current'])
+        self._build_loop(v, x)
+        batch, delay = self.timing.batch, self.timing.delay
+        n_samples = self.timing.n_samples
         self.epoch_mono = 0  #: monotonic time of sample 0 (realtime: the device clock)
         self.driver = self.make_driver(v)
         if self.lockstep and not getattr(self.driver, 'supports_lockstep', False):
@@ -154,19 +140,7 @@ class PlantNode(LifecycleNode):
             raise ConfigError(msg)
         guard_live_changes(self, SECTION, self._apply)
         self._make_endpoints()
-        self._state_w = cdr.StateSeriesWriter(self.joint)
-        self._truth_w = cdr.SignalSeriesWriter(contract.GROUND_TRUTH_SIGNALS)
-        self._applied_w = cdr.SignalSeriesWriter(contract.APPLIED_SIGNALS)
-        self._joint_states_w = cdr.StateWriter(self.joint)
-        rate = x['joint_states_rate']
-        #: every how many messages joint_states carries the newest sample (0: never)
-        self._joint_states_every = (max(1, round(v['rate_hz'] / batch / rate)) if rate > 0
-                                    else 0)
-        obs = x['observation_samples']
-        #: samples per applied_current / sim/ground_truth message (0: one per loop message)
-        self._obs_samples = (0 if self.lockstep or obs <= batch
-                             else -(-obs // batch) * batch)
-        self._obs_rows: list[Reading] = []  #: observation samples waiting for their message
+        self._make_writers(v, x)
         self.started = False
         self.driver_open = False
         self.active = False  #: lifecycle 'active': the valve may carry current
@@ -205,6 +179,43 @@ class PlantNode(LifecycleNode):
             f'{x["position_max"]:g}] m, |velocity| <= {x["velocity_limit"]:g} m/s, '
             + ('watchdog off (lockstep)' if self.lockstep else
                f'watchdog {x["command_timeout"] * 1e3:g} ms -> {x["safe_current"]:g} A'))
+
+    def _build_loop(self, v: dict[str, Any], x: dict[str, Any]) -> None:
+        """The safety layer, the loop's timing and bookkeeping, the device's horizons."""
+        self.safety = SafetyLayer(SafetyConfig(
+            i_max=v['i_max'], command_timeout_s=x['command_timeout'],
+            safe_current=x['safe_current'], position_min=x['position_min'],
+            position_max=x['position_max'], velocity_limit=x['velocity_limit'],
+            fault_holdoff_s=x['fault_holdoff'], watchdog=not self.lockstep))
+        self.dt_ns = round(1e9 / v['rate_hz'])
+        batch, delay = int(v['samples_per_message']), int(v['command_delay'])
+        duration = x['duration']
+        n_samples = int(round(duration * v['rate_hz'])) + 1 if duration > 0 else 0
+        self.timing = PlantTiming(self.dt_ns, batch, delay, n_samples,
+                                  max(1, round(x['max_command_age'] * 1e9 / self.dt_ns)),
+                                  session_timeout_ns=int(
+                                      (x['session_timeout'] or x['command_timeout']) * 1e9))
+        self.loop = PlantLoop(self.timing)
+        self.device = HorizonBuffer(
+            delay, batch, None if self.lockstep else int(x['command_timeout'] * 1e9),
+            uncovered=x['safe_current'])
+
+    def _make_writers(self, v: dict[str, Any], x: dict[str, Any]) -> None:
+        """The CDR writers of the topics it publishes, and how often each goes out."""
+        batch = self.timing.batch
+        self._state_w = cdr.StateSeriesWriter(self.joint)
+        self._truth_w = cdr.SignalSeriesWriter(contract.GROUND_TRUTH_SIGNALS)
+        self._applied_w = cdr.SignalSeriesWriter(contract.APPLIED_SIGNALS)
+        self._joint_states_w = cdr.StateWriter(self.joint)
+        rate = x['joint_states_rate']
+        #: every how many messages joint_states carries the newest sample (0: never)
+        self._joint_states_every = (max(1, round(v['rate_hz'] / batch / rate)) if rate > 0
+                                    else 0)
+        obs = x['observation_samples']
+        #: samples per applied_current / sim/ground_truth message (0: one per loop message)
+        self._obs_samples = (0 if self.lockstep or obs <= batch
+                             else -(-obs // batch) * batch)
+        self._obs_rows: list[Reading] = []  #: observation samples waiting for their message
 
     def _check_config(self, node_name: str) -> None:
         v, x = self.values, self.extra
