@@ -98,9 +98,8 @@ test-tools:
 # recorder; `eha run` writes the bag and its report (metrics.json, figure.png) and prints the paths.
 demo: venv
 	@rm -rf runs/demo && mkdir -p runs/demo
-	$(VENV)/bin/eha sim --params config/eha.yaml --case 1 --delay 2 --set eha_controller.delay_comp=2 \
-		--plot runs/demo/offline.png
-	$(VENV)/bin/eha run --params config/eha.yaml --mode realtime --case 1 --duration 5 --delay 2 \
+	$(VENV)/bin/eha sim --params config/eha.yaml --case 1 --plot runs/demo/offline.png
+	$(VENV)/bin/eha run --params config/eha.yaml --mode realtime --case 1 --duration 5 \
 		--realtime-priority 50 --bag runs/demo/bag
 
 # Every test.  EHA_REQUIRE_ROS=1: a test skipped because an import failed (rclpy, rosbags, ...)

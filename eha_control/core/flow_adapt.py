@@ -90,7 +90,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from eha_control.core.backend import SCALAR, Backend, kernel, sel, sqrt
+from eha_control.core.backend import BACKEND, SCALAR, Backend, kernel, sel, sqrt
 from eha_control.core.model import EHAParams
 
 __all__ = ['FlowGainEstimator', 'OUT_MAX', 'OUT_MIN', 'POS_P_MAX', 'POS_STATE_EPS',
@@ -128,6 +128,38 @@ POS_STATE_EPS = (1e-6, 1e-6, 1.0, 1.0, 1e-3, 1e-3, 1e-3, 1e-7, 1.0, 1e-7, 1e-6)
 
 
 @kernel
+def rls2(sigma: float, lam: float, p_max: float) -> Callable[..., tuple[Any, ...]]:
+    """The two-parameter recursive least-squares step both flow regressions share: leakage
+    ``sigma`` towards theta = 1, c = 0 in proportion to ``w_rest`` (1 standing still),
+    forgetting ``lam`` while moving, the covariance capped at ``p_max``."""
+
+    def step(theta: Any, c: Any, p11: Any, p12: Any, p22: Any, f1: Any, f2: Any, y: Any,
+             w_rest: Any) -> tuple[Any, ...]:
+        """Regressors (f1, f2), output y (weighted by excitation): (theta, c, P11, P12,
+        P22), each clamped."""
+        a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
+        den = 1.0 + f1 * a1 + f2 * a2
+        k1, k2 = a1 / den, a2 / den
+        e = y - theta * f1 - c * f2
+        th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
+        cc = c + k2 * e - sigma * c * w_rest
+        # covariance update; forgetting in proportion to excitation, decay at rest
+        g = (1.0 + lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
+        P11 = (p11 - k1 * a1) * g
+        P11 = sel(P11 < p_max, P11, p_max)  # min(p_max, .), NaN -> p_max alike
+        P12 = (p12 - k1 * a2) * g
+        P22 = (p22 - k2 * a2) * g
+        P22 = sel(P22 < p_max, P22, p_max)
+        lim = 0.99 * sqrt(P11 * P22)
+        P12 = sel(P12 > lim, lim, sel(P12 < -lim, -lim, P12))
+        theta = sel(th < THETA_MIN, THETA_MIN, sel(th > THETA_MAX, THETA_MAX, th))
+        c = sel(cc > C_MAX, C_MAX, sel(cc < -C_MAX, -C_MAX, cc))
+        return theta, c, P11, P12, P22
+
+    return step
+
+
+@kernel
 def flow_gain_update(model: EHAParams, dt: float, scale: float, decay: float, lam: float,
                      sigma: float) -> Callable[..., Any]:
     """``update(state, u, y2, y3) -> state``: one sample of the regression of the module doc.
@@ -135,6 +167,7 @@ def flow_gain_update(model: EHAParams, dt: float, scale: float, decay: float, la
     ``state`` = (theta_hat, c, Y, Phi, P11, P12, P22, x2 and x3 of the previous sample);
     ``u`` is the command that acted over the interval just ended."""
     alpha, beta, ps, vg = model.alpha, model.beta, model.Ps, model.valve_gain
+    rls2_step = rls2.build(BACKEND, sigma, lam, P_MAX)
 
     def update(state: tuple[Any, ...], u: Any, y2: Any, y3: Any) -> tuple[Any, ...]:
         theta, c, Y, Phi, p11, p12, p22, x2p, x3p = state
@@ -151,24 +184,8 @@ def flow_gain_update(model: EHAParams, dt: float, scale: float, decay: float, la
         ex = f1 * f1 + f2 * f2
         wd = sqrt(ex / (ex + EXC_SQ))  # excitation weighting of the regression
         f1, f2, y = f1 * wd, f2 * wd, y * wd
-        a1, a2 = p11 * f1 + p12 * f2, p12 * f1 + p22 * f2
-        den = 1.0 + f1 * a1 + f2 * a2
-        k1, k2 = a1 / den, a2 / den
-        e = y - theta * f1 - c * f2
         w_rest = PHI0_SQ / (ex + PHI0_SQ)  # 1 standing still, ~0 while moving
-        th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
-        cc = c + k2 * e - sigma * c * w_rest
-        # covariance update; forgetting in proportion to excitation, decay at rest
-        g = (1.0 + lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
-        P11 = (p11 - k1 * a1) * g
-        P11 = sel(P11 < P_MAX, P11, P_MAX)  # min(P_MAX, .), NaN -> P_MAX alike
-        P12 = (p12 - k1 * a2) * g
-        P22 = (p22 - k2 * a2) * g
-        P22 = sel(P22 < P_MAX, P22, P_MAX)
-        lim = 0.99 * sqrt(P11 * P22)
-        P12 = sel(P12 > lim, lim, sel(P12 < -lim, -lim, P12))
-        theta = sel(th < THETA_MIN, THETA_MIN, sel(th > THETA_MAX, THETA_MAX, th))
-        c = sel(cc > C_MAX, C_MAX, sel(cc < -C_MAX, -C_MAX, cc))
+        theta, c, P11, P12, P22 = rls2_step(theta, c, p11, p12, p22, f1, f2, y, w_rest)
         return theta, c, Y, Phi, P11, P12, P22, y2, y3
 
     return update
@@ -258,6 +275,7 @@ def flow_position_update(model: EHAParams, dt: float, scale: float, decay: float
     theta_hat clipped to [OUT_MIN, OUT_MAX]); ``u`` is the command over the interval just
     ended."""
     alpha, beta, ps, vg = model.alpha, model.beta, model.Ps, model.valve_gain
+    rls2_step = rls2.build(BACKEND, sigma, lam, POS_P_MAX)
 
     def update(state: tuple[Any, ...], u: Any, y1: Any, y3: Any) -> tuple[Any, ...]:
         theta, c, Y, Phi, p11, p12, p22, x1p, x3p, psi, _out = state
@@ -273,23 +291,8 @@ def flow_position_update(model: EHAParams, dt: float, scale: float, decay: float
         ex = f1 * f1
         wd = sqrt(ex / (ex + POS_EXC_SQ))  # excitation weighting of the regression
         f1w, f2, y = f1 * wd, psi * wd, y * wd
-        a1, a2 = p11 * f1w + p12 * f2, p12 * f1w + p22 * f2
-        den = 1.0 + f1w * a1 + f2 * a2
-        k1, k2 = a1 / den, a2 / den
-        e = y - theta * f1w - c * f2
         w_rest = PHI0_SQ / (ex + PHI0_SQ)  # 1 standing still, ~0 while moving
-        th = theta + k1 * e - sigma * (theta - 1.0) * w_rest
-        cc = c + k2 * e - sigma * c * w_rest
-        g = (1.0 + lam * (1.0 - w_rest)) * (1.0 - sigma * w_rest)
-        P11 = (p11 - k1 * a1) * g
-        P11 = sel(P11 < POS_P_MAX, P11, POS_P_MAX)  # min(P_MAX, .), NaN -> P_MAX alike
-        P12 = (p12 - k1 * a2) * g
-        P22 = (p22 - k2 * a2) * g
-        P22 = sel(P22 < POS_P_MAX, P22, POS_P_MAX)
-        lim = 0.99 * sqrt(P11 * P22)
-        P12 = sel(P12 > lim, lim, sel(P12 < -lim, -lim, P12))
-        theta = sel(th < THETA_MIN, THETA_MIN, sel(th > THETA_MAX, THETA_MAX, th))
-        c = sel(cc > C_MAX, C_MAX, sel(cc < -C_MAX, -C_MAX, cc))
+        theta, c, P11, P12, P22 = rls2_step(theta, c, p11, p12, p22, f1w, f2, y, w_rest)
         out = sel(theta < OUT_MIN, OUT_MIN, sel(theta > OUT_MAX, OUT_MAX, theta))
         return theta, c, Y, Phi, P11, P12, P22, y1, y3, psi, out
 
