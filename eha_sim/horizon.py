@@ -83,6 +83,7 @@ class HorizonBuffer:
         self.disabled = False
         self.armed = False  #: a horizon has arrived
         self.arm_sample = 0  #: the first sample of the first horizon: the watchdog's start
+        self.arm_rx_ns = 0  #: its receipt: a sample due before it is idle (no command yet)
         self.tripped = False
         self.trip_sample: int | None = None  #: the sample the watchdog tripped at
         self.trips = 0
@@ -100,7 +101,7 @@ class HorizonBuffer:
         if len(held) > self.keep:
             del held[0]
         if not self.armed:
-            self.armed, self.arm_sample = True, first
+            self.armed, self.arm_sample, self.arm_rx_ns = True, first, rx_ns
         return True
 
     def disable(self) -> None:
@@ -122,7 +123,8 @@ class HorizonBuffer:
         if self.disabled:
             self.counts[SAFE] += 1
             return self.zero, SAFE
-        if not self.armed or k < self.arm_sample:
+        if not self.armed or k < self.arm_sample or (t_ns is not None
+                                                     and t_ns < self.arm_rx_ns):
             self.counts[IDLE] += 1
             return self.zero, IDLE
         timeout = self.timeout_ns

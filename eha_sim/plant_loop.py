@@ -34,42 +34,22 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from eha_control.core.histogram import Histogram
 from eha_sim.driver import Reading
 from eha_sim.horizon import Horizon, due_sample
 
 __all__ = ['PlantLoop', 'PlantTiming', 'RttHistogram']
 
 
-class RttHistogram:
+class RttHistogram(Histogram):
     """Round-trip times in 1 us bins up to 100 ms (plus overflow): O(1) memory, percentiles."""
 
+    __slots__ = ()
     BIN_NS = 1000
     BINS = 100_000
 
     def __init__(self) -> None:
-        self.counts = array('q', bytes(8 * (self.BINS + 1)))
-        self.n = 0
-        self.max_ns = 0
-
-    def add(self, ns: int) -> None:
-        """One round trip [ns]."""
-        i = max(0, ns) // self.BIN_NS
-        self.counts[i if i < self.BINS else self.BINS] += 1
-        self.n += 1
-        if ns > self.max_ns:
-            self.max_ns = ns
-
-    def percentile(self, q: float) -> float | None:
-        """q-quantile [s] (upper edge of its bin), None without samples."""
-        if self.n == 0:
-            return None
-        import numpy as np
-
-        cum = np.cumsum(np.frombuffer(self.counts, dtype=np.int64))
-        i = int(np.searchsorted(cum, q * self.n))
-        if i >= self.BINS:  # the overflow bin: all we know is the maximum
-            return self.max_ns * 1e-9
-        return min((i + 1) * self.BIN_NS, self.max_ns) * 1e-9
+        super().__init__(self.BIN_NS, self.BINS)
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,11 @@ def _num(v: object) -> bool:
 #: factor 59.5) on this VM at 37 ns per iteration (robot-class --show): 91, 184 and 2200.
 #: The bounds are 2.2x (steps) and 2.75x (factor) those: a controller step twice as slow as
 #: today's fails here, and a robot-class machine (110 ns) still passes with today's code.
-#: (Measured in this test at load average 2.8: 114, 217 and 1394.)
-STEP_PER_LOOP_NS = 200.0  #: controller_step_us <= this * loop_ns / 1000
+#: (Measured in this test at load average 2.8: 114, 217 and 1394.)  The controller step has
+#: grown since: the default timing predicts 4 samples ahead (delay_comp 4, was 1) and issue
+#: 14's three terms add x1.19 (2026-12-17, in this test beside another suite: 14.4 us at 70
+#: ns per iteration, 206); its bound is 2x that.
+STEP_PER_LOOP_NS = 400.0  #: controller_step_us <= this * loop_ns / 1000
 SIM_STEP_PER_LOOP_NS = 400.0
 OFFLINE_FACTOR_X_LOOP_NS = 800.0  #: offline_realtime_factor >= this / loop_ns
 

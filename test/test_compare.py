@@ -69,7 +69,9 @@ def test_json_rows_and_figures(compare_json: tuple[int, dict, Path]) -> None:
     assert doc['all_stable'] and all(r['stable'] and r['stable_fraction'] == 1.0
                                      for r in doc['rows']), doc['rows']
     assert rc == 0
-    assert doc['rate_hz'] == 1000.0 and doc['delay'] == 1 and doc['seeds'] == [0, 1]
+    # the delay defaults to the file's delay_comp (its loop timing)
+    assert doc['rate_hz'] == 1000.0 and doc['seeds'] == [0, 1]
+    assert doc['delay'] == doc['delay_comp'] == 4
     assert len(doc['rows']) == 10
     for row in doc['rows']:
         for key in ('controller', 'case', 'label', 'stable', 'stable_fraction', 'rms_e1_m',
@@ -95,7 +97,7 @@ def test_rows_share_the_seeds_of_offline_simulate(compare_json: tuple[int, dict,
     params = load_params(CONFIG / 'eha.yaml')
     params['eha_sim'].update(load_case=2, seed=1)
     params['eha_controller'].update(controller='dob', dob_bandwidth=10.0)
-    m = simulate(params, 0.6, 1).metrics
+    m = simulate(params, 0.6, doc['delay']).metrics
     seed1 = next(s for s in row['per_seed'] if s['seed'] == 1)
     assert seed1['rms_e1_m'] == m['rms_e1_m']
     assert seed1['peak_abs_u_A'] == m['peak_abs_u_A']

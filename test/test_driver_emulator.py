@@ -369,6 +369,14 @@ def test_driver_faults_safe_state_and_recovery(tmp_path, domain):
 
 @pytest.mark.ros
 @pytest.mark.realtime
+def _stdout_of(pid: int) -> str | None:
+    """Where process ``pid``'s stdout goes (None: gone, or not ours to read)."""
+    try:
+        return os.readlink(f'/proc/{pid}/fd/1')
+    except OSError:
+        return None
+
+
 def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path, domain):
     values = params_with(('eha_sim.seed=6', *HORIZON_SETS), base=REPO / 'config' / 'eha.yaml')
     pf = write_params(tmp_path / 'p.yaml', values)
@@ -385,9 +393,10 @@ def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path, domain):
             if not line:
                 break
             seen += line
-        emu = [pid for pid, c in children(proc.pid).items()
-               if any(w.endswith(('eha_emulator', 'eha_sim.device.emulator'))
-                      for w in c.split()[:3])]
+        # the emulator: the child writing to its log (forked from eha run's warm
+        # interpreter, its command line is eha run's)
+        emu_log = str(tmp_path / 'logs' / 'eha_emulator.log')
+        emu = [pid for pid in children(proc.pid) if _stdout_of(pid) == emu_log]
         assert len(emu) == 1, (children(proc.pid), seen)
         os.kill(emu[0], signal.SIGKILL)
         t_kill = time.monotonic()

@@ -51,6 +51,22 @@ def test_fresh_then_buffered_then_uncovered_and_latched():
     assert dev.counts == [2, 1, 3, 2, 0]
 
 
+def test_samples_due_before_the_first_command_arrived_are_idle():
+    """The watchdog starts with the first command: the samples whose time came before it
+    arrived are idle (no command was ever received), even when the plant judges them later
+    (a message of samples taken at once), not uncovered, and nothing trips."""
+    dev = HorizonBuffer(delay=4, batch=5, timeout_ns=10 * MS)
+    # the first answer (to message 0..4, covering 8..23) arrives late, at 11.5 ms
+    dev.receive(4, 8, [0.1] * 16, 11_500_000)
+    # the plant judges 8..11 at their own times, before that receipt: idle
+    assert [dev.current_for(k, k * MS) for k in range(8, 12)] == [(0.0, IDLE)] * 4
+    assert dev.trips == 0 and not dev.tripped
+    # from 12 on (after the receipt) the horizon applies
+    assert dev.current_for(12, 12 * MS) == (pytest.approx(0.1), FRESH)
+    # once armed, a sample no horizon covers in time trips as always
+    assert dev.current_for(24, 24 * MS) == (0.0, UNCOVERED) and dev.trips == 1
+
+
 def test_a_horizon_counts_only_from_its_receipt_on():
     """The device judges each sample at its own time: a command that arrived after a
     sample's time does not apply to it, even when the host asks later (a stalled host)."""

@@ -177,3 +177,28 @@ def test_cdr_readers_match_the_message_readers():
             cdr.read_state_series_cdr(serialize_message(bad), 'eha_joint')
     with pytest.raises(C.ContractError):
         cdr.read_reference_cdr(serialize_message(ref)[:100], 'eha_joint')
+
+
+@pytest.mark.parametrize('seed', range(5))
+def test_histogram_percentiles_equal_the_cumulative_sum(seed):
+    """``Histogram.percentile`` (coarse counts, then one group of bins) gives what a search
+    of the cumulative counts gives, at every quantile and at the edges: empty groups, the
+    last fine bin, the overflow bin."""
+    import random
+
+    import numpy as np
+
+    from eha_control.bag.ledger import LagHistogram
+
+    rng = random.Random(seed)
+    for h in (RttHistogram(), LagHistogram()):
+        top = h.bins * h.bin_ns
+        for v in [rng.choice([rng.randrange(0, 3_000_000), rng.randrange(0, 2 * top),
+                              top - 1, top, -5]) for _ in range(rng.randrange(1, 400))]:
+            h.add(v)
+        cum = np.cumsum(np.frombuffer(h.counts, dtype=np.int64))
+        for q in (0.0, 1e-6, 0.01, 0.5, 0.9, 0.99, 1.0, rng.random()):
+            i = int(np.searchsorted(cum, q * h.n))
+            want = (h.max_ns * 1e-9 if i >= h.bins
+                    else min((i + 1) * h.bin_ns, h.max_ns) * 1e-9)
+            assert h.percentile(q) == want, (q, h.percentile(q), want)

@@ -25,8 +25,9 @@ any length).  Stamps below ``SIM_TIME_MAX_NS`` are simulated time (lockstep): no
 
 from __future__ import annotations
 
-from array import array
 from typing import Any
+
+from eha_control.core.histogram import Histogram
 
 __all__ = ['LAG_BIN_NS', 'LagHistogram', 'SIM_TIME_MAX_NS', 'SampleLedger', 'TopicLedger']
 
@@ -36,34 +37,13 @@ LAG_BIN_NS = 100_000  #: lag histogram bin [ns] (0.1 ms)
 _LAG_BINS = 100_000  #: bins up to 10 s; later lags go to an overflow bin (the maximum is kept)
 
 
-class LagHistogram:
+class LagHistogram(Histogram):
     """Lags [ns] in ``LAG_BIN_NS`` bins up to 10 s (plus overflow): count, percentiles, max."""
 
-    __slots__ = ('counts', 'n', 'max_ns')
+    __slots__ = ()
 
     def __init__(self) -> None:
-        self.counts = array('q', bytes(8 * (_LAG_BINS + 1)))
-        self.n = 0
-        self.max_ns = 0
-
-    def add(self, lag_ns: int) -> None:
-        i = lag_ns // LAG_BIN_NS if lag_ns > 0 else 0
-        self.counts[i if i < _LAG_BINS else _LAG_BINS] += 1
-        self.n += 1
-        if lag_ns > self.max_ns:
-            self.max_ns = lag_ns
-
-    def percentile(self, q: float) -> float | None:
-        """The q-quantile [s] (upper edge of its bin, at most the maximum), None if empty."""
-        if not self.n:
-            return None
-        import numpy as np
-
-        cum = np.cumsum(np.frombuffer(self.counts, dtype=np.int64))
-        i = int(np.searchsorted(cum, q * self.n))
-        if i >= _LAG_BINS:
-            return self.max_ns * 1e-9
-        return min((i + 1) * LAG_BIN_NS, self.max_ns) * 1e-9
+        super().__init__(LAG_BIN_NS, _LAG_BINS)
 
     def summary(self) -> dict[str, Any] | None:
         if not self.n:

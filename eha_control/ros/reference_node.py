@@ -159,6 +159,8 @@ class ReferenceNode(Node):
             return
         self.epoch_ns = stamp
         self.plant_clock.observe(samples[-1][0], rx)  # (sent when its newest sample was due)
+        # the first preview before anything else: the controller answers no message before it
+        self.publish_from(0)
         self.get_logger().info(
             f'profile t = 0 at the first joint_state_series sample ({self.epoch_ns * 1e-9:.6f} '
             f's; the plant clock is {(stamp - self.get_clock().now().nanoseconds) * 1e-3:+.0f} '
@@ -167,7 +169,6 @@ class ReferenceNode(Node):
         self.sub_sync = self.create_subscription(
             contract.JOINT_STATES.type, contract.JOINT_STATES.name, self._on_sync,
             contract.JOINT_STATES.qos(), raw=True)
-        self.publish_from(0)
         # one timer per stride (not per sample): the preview's start is taken from the clock
         self.timer = self.create_timer(self.stride * self.dt_ns * 1e-9, self._on_tick)
 
