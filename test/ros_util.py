@@ -243,6 +243,12 @@ def series_points(msgs: Iterable[Any]) -> dict[int, tuple[float, ...]]:
     return out
 
 
+def samples_at_least(n: int) -> Any:
+    """A ``Listener.wait_until`` predicate: the series messages hold ``n`` samples or more
+    (the observation topics carry several samples per message)."""
+    return lambda msgs: sum(len(m.points) for m in msgs) >= n
+
+
 def has_sample(stamp_ns: int) -> Any:
     """A ``Listener.wait_until`` predicate: a series message holds the sample ``stamp_ns``."""
     def pred(msgs: list[Any]) -> bool:

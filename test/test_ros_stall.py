@@ -20,8 +20,8 @@ import warnings
 
 import pytest
 
-from ros_util import (MODULES, REPO, Listener, params_with, series_points, start_nodes,
-                      stop_all, write_params)
+from ros_util import (MODULES, REPO, Listener, params_with, samples_at_least, series_points,
+                      start_nodes, stop_all, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -47,7 +47,8 @@ def _run(tmp_path, domain, stall):
         procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=False,
                             extra={'eha_sim': sim_args})
         try:
-            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 160, timeout=60.0)
+            # 0.8 s of samples (counted by sample: messages carry observation_samples each)
+            lis.wait_until(C.GROUND_TRUTH.name, samples_at_least(800), timeout=60.0)
             window = CpuWindow()
             marks = stall(procs, lis) if stall else None
             end = time.monotonic() + 30.0

@@ -20,8 +20,8 @@ import time
 
 import pytest
 
-from ros_util import (MODULES, REPO, Listener, params_with, series_points, start_nodes,
-                      stop_all, write_params)
+from ros_util import (MODULES, REPO, Listener, params_with, samples_at_least, series_points,
+                      start_nodes, stop_all, write_params)
 
 pytest.importorskip('rclpy')
 
@@ -44,7 +44,8 @@ def test_sigkill_controller_zero_current_latched(tmp_path, plant_frozen, domain)
         procs = start_nodes(MODULES, domain, pf, tmp_path, lockstep=False,
                             extra={'eha_sim': sim_args})
         try:
-            lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 200, timeout=60.0)
+            # 1 s of samples (counted by sample: messages carry observation_samples each)
+            lis.wait_until(C.GROUND_TRUTH.name, samples_at_least(1000), timeout=60.0)
             sim, ctrl = procs['eha_sim'].proc, procs['eha_controller'].proc
             if plant_frozen:
                 os.kill(sim.pid, signal.SIGSTOP)

@@ -43,6 +43,11 @@ SECTION = 'eha_controller'
 EXTRAS = CONTROLLER_EXTRAS  #: node-local parameters (eha_control.params.node_local)
 
 
+#: the controller's joint_state_series history: 100 messages, 0.1 s at one sample per
+#: message, so a busy moment (start-up) loses no sample the estimators must see (at the
+#: contract's depth of 10, M = 1 lost 4-15 samples in the first 60 ms of every run)
+_SERIES_DEPTH = 100
+
 #: realtime: the waiting controller_state rows go out once joint_state_series has been quiet
 #: this long (the run's end, or a stall: the observers are not kept waiting) [ns]
 _STATE_FLUSH_NS = 15_000_000
@@ -119,7 +124,7 @@ class ControllerNode(Node):
     def _subscribe_state(self) -> None:
         self.sub_state = self.create_subscription(
             contract.JOINT_STATE_SERIES.type, contract.JOINT_STATE_SERIES.name, self._on_series,
-            contract.JOINT_STATE_SERIES.qos(), raw=True)
+            contract.JOINT_STATE_SERIES.qos(_SERIES_DEPTH), raw=True)
 
     def _check_ready(self) -> None:
         if self._ready_timer is None or self._ready_timer.is_canceled():
