@@ -6,8 +6,9 @@ Tiers:
 * ``realtime`` its verdict depends on wall-clock timing (1 kHz loops, stall and latency bounds);
 * ``slow``     it takes more than a few seconds on the 2-core VM (see pytest.ini).
 
-``make test-unit`` runs ``-m "not ros and not slow"`` (the pure tier, no DDS); ``make test``
-runs everything, with ``EHA_REQUIRE_ROS=1``: there a test skipped because an import failed
+``make test-unit`` runs ``-m "not ros and not slow and not realtime"`` on both cores (the pure
+tier, no DDS); ``make test`` runs everything (the non-ROS, untimed tests on both cores, then the
+``ros`` and ``realtime`` ones one at a time), with ``EHA_REQUIRE_ROS=1``: there a test skipped because an import failed
 (``pytest.importorskip('rclpy')``, ``'rosbags'``, ...) is a failure, not a skip, so a broken
 install cannot turn the ROS suite into skips and a green run.
 """

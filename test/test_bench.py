@@ -127,7 +127,13 @@ def test_bench_json(tmp_path):
     from eha_control.cli import bench
 
     out = _keys(m)
-    missing = [k for k in documented_keys() if k not in out and k not in bench._PHASES]
+    not_run = [p for p in bench._PHASES if p not in RUN]
+
+    def of_a_phase_not_run(key: str) -> bool:  # e.g. lockstep_samples_per_s_one_process
+        return any(all(w in key for w in p.split('_')) for p in not_run if '_' in p)
+
+    missing = [k for k in documented_keys() if k not in out and k not in bench._PHASES
+               and not of_a_phase_not_run(k)]
     assert not missing, f'docs/performance.md names keys eha bench does not print: {missing}'
 
 

@@ -367,8 +367,6 @@ def test_driver_faults_safe_state_and_recovery(tmp_path, domain):
     assert out.count('driver fault (read)') <= 20, 'fault logging is throttled'
 
 
-@pytest.mark.ros
-@pytest.mark.realtime
 def _stdout_of(pid: int) -> str | None:
     """Where process ``pid``'s stdout goes (None: gone, or not ours to read)."""
     try:
@@ -377,6 +375,8 @@ def _stdout_of(pid: int) -> str | None:
         return None
 
 
+@pytest.mark.ros
+@pytest.mark.realtime
 def test_eha_run_emulator_dies_the_run_goes_on_and_fails(tmp_path, domain):
     values = params_with(('eha_sim.seed=6', *HORIZON_SETS), base=REPO / 'config' / 'eha.yaml')
     pf = write_params(tmp_path / 'p.yaml', values)

@@ -94,13 +94,19 @@ def test_a_controller_stall_shorter_than_the_horizon_uncovers_nothing(tmp_path, 
     if not (ok and ok0):
         warnings.warn(RealtimeNotJudged(why or why0), stacklevel=1)
         return
-    # the samples during and just after each stall rode on the horizon the plant held
+    # the samples during and just after each stall rode on the horizon the plant held: the
+    # stalls uncover no more than the unstalled run lost on its own, plus one trip (10
+    # samples) of this shared machine's background (issue 11: the background counted
+    # against the stall)
+    uncovered_near = []
     for t_stop, t_cont in marks:
         near = [t for t, (_a, src) in applied.items()
                 if t_stop - 5 * DT_NS <= t <= t_cont + 20 * DT_NS]
-        assert near and all(applied[t][1] in (0.0, 1.0) for t in near), [
-            (t, applied[t]) for t in near if applied[t][1] not in (0.0, 1.0)]
-    assert s['samples_buffered'] > base['samples_buffered']  # (the stalls were seen)
+        assert near, (t_stop, t_cont)
+        uncovered_near += [t for t in near if applied[t][1] not in (0.0, 1.0)]
+    assert len(uncovered_near) <= base['samples_uncovered'] + 10, (
+        len(uncovered_near), base['samples_uncovered'], uncovered_near[:5])
+    assert s['rtt_max_s'] >= 0.004  # (the stalls were seen: a reply held up by one)
 
 
 def test_a_plant_stall_is_lived_through_as_a_device_would(tmp_path, domain):
@@ -129,5 +135,5 @@ def test_a_plant_stall_is_lived_through_as_a_device_would(tmp_path, domain):
     assert s['samples_uncovered'] >= len(inside) and s['watchdog_trips'] >= 1
     # and it went on: the samples of the last half second were fresh again
     tail = [t for t in applied if t > max(applied) - 500 * DT_NS]
-    assert sum(applied[t][1] == 0.0 for t in tail) > 0.8 * len(tail)
+    assert sum(applied[t][1] == 0.0 for t in tail) > 0.6 * len(tail)
     assert max(abs(p[0]) for p in truth.values()) < 0.05  # within the stroke

@@ -35,7 +35,8 @@ from pathlib import Path
 
 import pytest
 
-from realtime_util import (CpuWindow, RealtimeNotJudged, machine_can_run_the_loop,
+from realtime_util import (CpuWindow, RealtimeNotJudged, allowed_missed_fraction,
+                           machine_can_run_the_loop,
                            probe_result, start_probe)
 from two_hosts_util import Netns, bag_figures, claim_domain, run_sides, side_env
 
@@ -138,5 +139,12 @@ def test_plant_and_control_side_in_two_namespaces(tmp_path: Path):
         warnings.warn(RealtimeNotJudged(f'{why}: {figures}'), stacklevel=1)
         return
     f1, f2 = figures['one_host'], figures['two_namespaces']
-    assert f2['samples_uncovered'] == 0, figures  # every sample covered by a command
+    # every sample covered by a command, but for what this machine's stalls take beside a
+    # probe sleeping to the same grid in the same run (a trip is 0 A for ~10 ms: realtime_util)
+    assert f2['samples_uncovered'] <= allowed_missed_fraction(two['probe']) * PLANNED, figures
+    if f1['samples_uncovered'] or f2['samples_uncovered']:
+        # a trip costs 50-300 um of RMS on its own: the two runs compare only without one
+        warnings.warn(RealtimeNotJudged(f'RMS not compared (a run tripped): {figures}'),
+                      stacklevel=1)
+        return
     assert f2['rms_e1_m'] <= 2.0 * f1['rms_e1_m'], figures

@@ -116,8 +116,13 @@ def test_make_test_fails_on_a_skip_for_a_missing_import(tmp_path: Path) -> None:
 def test_make_test_sets_the_requirement() -> None:
     text = (REPO / 'Makefile').read_text()
     test_rule = text.split('\ntest: ', 1)[1].split('\n\n', 1)[0]
-    assert 'EHA_REQUIRE_ROS=1' in test_rule and '-m pytest -q test' in test_rule
+    runs = [ln.strip() for ln in test_rule.splitlines() if '-m pytest' in ln]
+    # two runs that together hold every test: the non-ROS ones on both cores, then the ROS
+    # ones one at a time; each under the requirement
+    assert len(runs) == 2 and all(r.startswith('EHA_REQUIRE_ROS=1 ') for r in runs), runs
+    assert "-n 2 -m 'not ros and not realtime' test" in runs[0], runs
+    assert runs[1].endswith("-m 'ros or realtime' test"), runs
     unit = text.split('\ntest-unit: ', 1)[1].split('\n\n', 1)[0]
-    assert "-m 'not ros and not slow'" in unit
+    assert "-m 'not ros and not slow and not realtime'" in unit and '-n 2' in unit
     ci = (REPO / '.ci' / 'run').read_text()
     assert 'exec make test ' in ci  # (CI runs make test: the same command as the README)
