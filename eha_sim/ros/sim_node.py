@@ -829,7 +829,9 @@ class PlantNode(LifecycleNode):
 
         end = time.monotonic() + _ACK_WAIT_S
         try:
-            for pub in (self.pub_series, self.pub_applied, self.pub_truth):
+            # /diagnostics too: its last status says 'done', which ends the control side of a
+            # two-host run (eha run --only control) that did not see the series stop otherwise
+            for pub in (self.pub_series, self.pub_applied, self.pub_truth, self.pub_diag):
                 left = max(0.0, end - time.monotonic())
                 pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
         except (KeyboardInterrupt, RuntimeError) as exc:  # a second stop signal: go now
