@@ -283,9 +283,14 @@ def test_device_watchdog_zero_within_timeout_of_the_last_command_and_latched(tmp
     assert trip[0] > t_silent - 50 * DT_NS, 'the final trip came with the silence'
     # the command it tripped after: the newest one sent before the trip sample's time (this
     # process on a loaded VM may have sent its intended last one too late, after the trip;
-    # answering a sample before the trip, that one cannot clear it)
-    last_sent, last_answered = max(c for c in r.sent if c[0] < trip[0])
-    covered = [s for t, _c, s in samples if last_sent + 2 * DT_NS <= t < trip[0]]
+    # answering a sample before the trip, that one cannot clear it; one sent within 2 ms of
+    # the trip has no sample of its own before it: the newest one with samples of its own)
+    covered: list[int] = []
+    for last_sent, last_answered in sorted((c for c in r.sent if c[0] < trip[0]),
+                                           reverse=True):
+        covered = [s for t, _c, s in samples if last_sent + 2 * DT_NS <= t < trip[0]]
+        if covered:
+            break
     assert covered and set(covered) <= {FRESH, BUFFERED}, 'it took effect until the trip'
     # the device's own account (its clock): the sample it tripped at came more than the
     # timeout, and at most one sample more, after it received the newest command
