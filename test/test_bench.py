@@ -49,7 +49,9 @@ def _num(v: object) -> bool:
 #: ns per iteration, 206); its bound is 2x that.
 STEP_PER_LOOP_NS = 400.0  #: controller_step_us <= this * loop_ns / 1000
 SIM_STEP_PER_LOOP_NS = 400.0
-OFFLINE_FACTOR_X_LOOP_NS = 800.0  #: offline_realtime_factor >= this / loop_ns
+#: (2026-12-17: 18.9 at 40.5 ns and 11.8 at 65 ns, i.e. 765-770, with the 5/4/16 timing and
+#: issue 14's terms; the bound is half that)
+OFFLINE_FACTOR_X_LOOP_NS = 385.0  #: offline_realtime_factor >= this / loop_ns
 
 
 def test_bench_json(tmp_path):

@@ -108,7 +108,9 @@ def test_with_the_default_timeout_a_hand_over_comes_after_a_trip(tmp_path: Path)
 def test_a_silent_commander_hands_over(tmp_path: Path):
     """The first controller stops; 10 ms (command_timeout) later the second takes over."""
     summary = tmp_path / 'summary.json'
-    sim_args = ['--ros-args', '--params-file', str(PARAMS), '-p', 'duration:=5.0',
+    # 10 s: the second controller must start (imports, discovery) while the run goes on,
+    # which took over 4.5 s in a whole-suite run here
+    sim_args = ['--ros-args', '--params-file', str(PARAMS), '-p', 'duration:=10.0',
                 '-p', f'summary_file:={summary}']
     with claim_domain() as domain:
         env = side_env(domain)
