@@ -204,15 +204,10 @@ def run_with_probe(cmd: list[str], *, env: dict[str, str], cwd: Path, duration_s
 def loop_ns(n: int = 300_000, runs: int = 5) -> float:
     """ns per iteration of ``for i in range(n): s += i`` in a function, best of ``runs``:
     the measure of Python speed ``robot-class`` uses (110 ns on its reference robot
-    computer, 37 ns on this VM when it is quiet)."""
-    best = float('inf')
-    for _ in range(runs):
-        t = time.perf_counter()
-        s = 0
-        for i in range(n):
-            s += i
-        best = min(best, time.perf_counter() - t)
-    return best / n * 1e9
+    computer, 37 ns on this VM when it is quiet); the one ``eha bench`` reports."""
+    from eha_control.cli.bench import python_loop_ns
+
+    return python_loop_ns(n, runs)
 
 
 def loop_ns_fresh() -> float:
