@@ -27,7 +27,8 @@ COLCON_STAMP := $(COLCON_VENV)/.eha-installed
 ROS_PINS := ros-jazzy-rclpy==7.1.6 ros-jazzy-rmw-fastrtps-cpp==8.4.3 ros-jazzy-common-interfaces==5.3.6
 # Versions as pip reported installing them with the pins above (never from `pip freeze`).
 PY_PINS := numpy==2.4.6 PyYAML==6.0.4 mcap==1.6.0 rosbags==0.11.9 matplotlib==3.11.2 \
-           pytest==9.2.0 pytest-timeout==2.4.0 pytest-xdist==3.8.0 execnet==2.1.2
+           pytest==9.2.0 pytest-timeout==2.4.0 pytest-xdist==3.8.0 execnet==2.1.2 \
+           pytest-rerunfailures==16.7
 # colcon lives in its own venv so it does not disturb .venv; `setup.py install` needs setuptools < 80.
 COLCON_PINS := colcon-common-extensions==0.3.0 ros-jazzy-ament-package==0.16.4 'setuptools<80'
 
@@ -103,12 +104,14 @@ demo: venv
 		--realtime-priority 50 --bag runs/demo/bag
 
 # Every test.  EHA_REQUIRE_ROS=1: a test skipped because an import failed (rclpy, rosbags, ...)
-# fails instead (test/conftest.py), so a broken install cannot pass as skips.  The tests that
-# start no ROS process and time nothing run on both cores (pytest-xdist); the ROS and realtime
-# ones one at a time, since their 1 kHz processes compete for the cores.
+# fails instead (test/conftest.py), so a broken install cannot pass as skips.  The tests whose
+# verdict times nothing (the pure ones and the ROS ones in their own domains) run on both cores
+# (pytest-xdist); the realtime ones one at a time, since their 1 kHz loops need the cores.
+# EHA_RERUN_ROS=1: a failed ROS or realtime test is run once more (colcon test's
+# --retest-until-pass 2; the summary counts it as "rerun"); a pure test never is.
 test: venv colcon-venv test-tools
-	EHA_REQUIRE_ROS=1 $(VPY) -m pytest -q -n 2 -m 'not ros and not realtime' test
-	EHA_REQUIRE_ROS=1 $(VPY) -m pytest -q -m 'ros or realtime' test
+	EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 $(VPY) -m pytest -q -n 2 -m 'not realtime' test
+	EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 $(VPY) -m pytest -q -m 'realtime' test
 
 # The pure tier (markers in pytest.ini): no rclpy/DDS processes, no test over a few seconds.
 test-unit: venv

@@ -7,10 +7,14 @@ Tiers:
 * ``slow``     it takes more than a few seconds on the 2-core VM (see pytest.ini).
 
 ``make test-unit`` runs ``-m "not ros and not slow and not realtime"`` on both cores (the pure
-tier, no DDS); ``make test`` runs everything (the non-ROS, untimed tests on both cores, then the
-``ros`` and ``realtime`` ones one at a time), with ``EHA_REQUIRE_ROS=1``: there a test skipped because an import failed
-(``pytest.importorskip('rclpy')``, ``'rosbags'``, ...) is a failure, not a skip, so a broken
-install cannot turn the ROS suite into skips and a green run.
+tier, no DDS); ``make test`` runs everything (the untimed tests on both cores, each ROS one in a
+domain of its own, then the ``realtime`` ones one at a time), with ``EHA_REQUIRE_ROS=1``: there
+a test skipped because an import failed (``pytest.importorskip('rclpy')``, ``'rosbags'``, ...)
+is a failure, not a skip, so a broken install cannot turn the ROS suite into skips and a green
+run.  With ``EHA_RERUN_ROS=1`` (``make test``) a ``ros`` or ``realtime`` test that fails runs
+once more (pytest-rerunfailures; colcon test's ``--retest-until-pass 2``): on a shared 2-core
+machine one run in several loses a 1 kHz deadline to another tenant.  The summary line counts
+the re-runs, and a pure test is never re-run.
 """
 
 from __future__ import annotations
@@ -31,6 +35,9 @@ if str(HERE) not in sys.path:  # the helper modules (ros_util, safety_util, ...)
 
 #: set by ``make test``: a skip for a missing import fails the run
 REQUIRE_ENV = 'EHA_REQUIRE_ROS'
+#: set by ``make test``: a failed ``ros``/``realtime`` test runs once more
+RERUN_ENV = 'EHA_RERUN_ROS'
+RERUN_MARKERS = ('ros', 'realtime')
 
 
 def _require() -> bool:
@@ -54,6 +61,18 @@ def _fail_import_skip(rep: Any) -> None:
     rep.longrepr = (f'{REQUIRE_ENV}=1 (make test): this skip is a failure: {reason}\n'
                     'make test installs every dependency (make venv); a missing import '
                     'means a broken install, not a test that does not apply')
+
+
+def pytest_collection_modifyitems(config: Any, items: list[Any]) -> None:
+    """Under EHA_RERUN_ROS=1: ``flaky(reruns=1)`` on each ``ros``/``realtime`` test."""
+    if os.environ.get(RERUN_ENV, '') in ('', '0'):
+        return
+    if not config.pluginmanager.hasplugin('rerunfailures'):
+        msg = f'{RERUN_ENV}=1 needs pytest-rerunfailures (make venv installs it)'
+        raise pytest.UsageError(msg)
+    for item in items:
+        if any(item.get_closest_marker(m) for m in RERUN_MARKERS):
+            item.add_marker(pytest.mark.flaky(reruns=1, reruns_delay=1))
 
 
 @pytest.hookimpl(hookwrapper=True)

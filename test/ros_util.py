@@ -1,8 +1,8 @@
 """Shared helpers for the ROS tests (test/test_ros_*.py): real node processes, real DDS.
 
 Every test gets a private ``ROS_DOMAIN_ID`` (10-29 on this machine; the ``domain`` fixture of
-conftest.py) and discovery limited to localhost; every process a test starts is ended by the test (``NodeProcess.stop``), and every
-in-test listener has its own ``rclpy.Context``.
+conftest.py) and discovery limited to localhost; every process a test starts is ended by the
+test (``NodeProcess.stop``), and every in-test listener has its own ``rclpy.Context``.
 """
 
 from __future__ import annotations
@@ -113,12 +113,21 @@ class NodeProcess:
             return None
         return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
+    def dump_stacks(self) -> None:
+        """A node still running: its threads' stacks into its log (SIGUSR1, faulthandler in
+        ``run_nodes``), so that a failure shows where it was stuck."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGUSR1)
+            time.sleep(0.5)
+
     def stop(self, timeout: float = 10.0) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL; return the exit code."""
+        """SIGINT, then (its stacks in the log) SIGTERM, then SIGKILL; the exit code."""
         for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0),
                           (signal.SIGKILL, 3.0)):
             if self.proc.poll() is not None:
                 break
+            if sig == signal.SIGTERM:
+                self.dump_stacks()
             self.proc.send_signal(sig)
             if self.wait(wait) is not None:
                 break

@@ -86,7 +86,7 @@ def test_ros_tests_that_judge_timing_are_marked_realtime() -> None:
 
 
 def _run_pytest(tmp: Path, **env: str) -> subprocess.CompletedProcess[str]:
-    e = {k: v for k, v in os.environ.items() if k != 'EHA_REQUIRE_ROS'}
+    e = {k: v for k, v in os.environ.items() if k not in ('EHA_REQUIRE_ROS', 'EHA_RERUN_ROS')}
     e.update(env)
     return subprocess.run([sys.executable, '-m', 'pytest', '-q', '-p', 'no:cacheprovider',
                            '-c', str(tmp / 'pytest.ini'), str(tmp)], cwd=tmp, env=e,
@@ -113,15 +113,43 @@ def test_make_test_fails_on_a_skip_for_a_missing_import(tmp_path: Path) -> None:
     assert fn.returncode == 1 and '1 failed' in fn.stdout and '1 skipped' in fn.stdout, fn.stdout
 
 
+def test_make_test_reruns_a_failed_ros_test_once_and_a_pure_one_never(tmp_path: Path) -> None:
+    shutil.copy(HERE / 'conftest.py', tmp_path / 'conftest.py')
+    (tmp_path / 'pytest.ini').write_text('[pytest]\nmarkers =\n    ros: r\n    realtime: t\n')
+    # each test fails on its first call and passes on its second (a file counts the calls)
+    (tmp_path / 'test_once.py').write_text(
+        'import pytest\nfrom pathlib import Path\n\n'
+        'def _second(name):\n'
+        '    f = Path(__file__).with_name(name)\n'
+        '    n = int(f.read_text()) if f.exists() else 0\n'
+        '    f.write_text(str(n + 1))\n'
+        '    assert n >= 1, "first call"\n\n'
+        '@pytest.mark.ros\ndef test_ros():\n    _second("ros.n")\n\n'
+        '@pytest.mark.realtime\ndef test_rt():\n    _second("rt.n")\n\n'
+        'def test_pure():\n    _second("pure.n")\n\n'
+        '@pytest.mark.ros\ndef test_ros_always_fails():\n    assert False\n')
+    r = _run_pytest(tmp_path, EHA_RERUN_ROS='1')
+    # the two marked ones pass on their re-run; the pure one fails (never re-run); one that
+    # fails twice fails
+    assert r.returncode == 1, r.stdout
+    assert '2 failed, 2 passed, 3 rerun' in r.stdout, r.stdout
+    assert (tmp_path / 'pure.n').read_text() == '1' and (tmp_path / 'ros.n').read_text() == '2'
+    for f in ('ros.n', 'rt.n', 'pure.n'):
+        (tmp_path / f).unlink()
+    plain = _run_pytest(tmp_path)  # without it: nothing re-run
+    assert '4 failed' in plain.stdout and 'rerun' not in plain.stdout, plain.stdout
+
+
 def test_make_test_sets_the_requirement() -> None:
     text = (REPO / 'Makefile').read_text()
     test_rule = text.split('\ntest: ', 1)[1].split('\n\n', 1)[0]
     runs = [ln.strip() for ln in test_rule.splitlines() if '-m pytest' in ln]
-    # two runs that together hold every test: the non-ROS ones on both cores, then the ROS
-    # ones one at a time; each under the requirement
-    assert len(runs) == 2 and all(r.startswith('EHA_REQUIRE_ROS=1 ') for r in runs), runs
-    assert "-n 2 -m 'not ros and not realtime' test" in runs[0], runs
-    assert runs[1].endswith("-m 'ros or realtime' test"), runs
+    # two runs that together hold every test: the untimed ones on both cores, then the
+    # realtime ones one at a time; each under the requirement, re-running a failed ROS test
+    assert len(runs) == 2, runs
+    assert all(r.startswith('EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 ') for r in runs), runs
+    assert "-n 2 -m 'not realtime' test" in runs[0], runs
+    assert runs[1].endswith("-m 'realtime' test") and '-n ' not in runs[1], runs
     unit = text.split('\ntest-unit: ', 1)[1].split('\n\n', 1)[0]
     assert "-m 'not ros and not slow and not realtime'" in unit and '-n 2' in unit
     ci = (REPO / '.ci' / 'run').read_text()

@@ -327,6 +327,8 @@ def _stop_all(procs: dict[str, subprocess.Popen[bytes]]) -> None:
         alive = [p for p in procs.values() if p.poll() is None]
         if not alive:
             return
+        if sig == signal.SIGTERM:  # SIGINT was not enough: first, where each is stuck
+            _dump_stacks(alive)
         for p in alive:
             try:
                 p.send_signal(sig)
@@ -335,6 +337,17 @@ def _stop_all(procs: dict[str, subprocess.Popen[bytes]]) -> None:
         end = time.monotonic() + wait
         while time.monotonic() < end and any(p.poll() is None for p in alive):
             time.sleep(0.05)
+
+
+def _dump_stacks(procs: list[subprocess.Popen[bytes]]) -> None:
+    """SIGUSR1: each of our processes (``run_nodes``, the emulator) writes its threads'
+    Python stacks to its log (faulthandler) and runs on."""
+    for p in procs:
+        try:
+            p.send_signal(signal.SIGUSR1)
+        except ProcessLookupError:
+            pass
+    time.sleep(0.3)
 
 
 def die_with_parent() -> None:

@@ -177,10 +177,12 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
     The nodes are built in order (a ``ConfigError`` from any of them: exit code 2, the ones
     already built are destroyed); the loop ends on SIGINT/SIGTERM, at rclpy shutdown or
     when any node sets ``finished``; then a node's ``drain(executor, stop)``, if it has one,
-    spins on until it is done or a second signal arrives (``stop`` holds the signals).  The exit code is the largest ``exit_code`` of them.
+    spins on until it is done or a second signal arrives (``stop`` holds the signals).  The
+    exit code is the largest ``exit_code`` of them.
     Between nodes of one process Fast DDS delivers intra-process: a publication reaches the
     subscriber's callback through the executor's queue, with no thread hand-off.
     """
+    import faulthandler
     import signal
 
     import rclpy
@@ -210,6 +212,9 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
         return max((int(getattr(n, 'exit_code', 0)) for n in nodes), default=0)
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # `kill -USR1 PID`: every thread's Python stack to stderr, the node running on; what a
+    # node that does not stop is doing (the tests send it before they escalate to SIGTERM)
+    faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
     try:
         for factory in factories:
             nodes.append(factory(args=args))

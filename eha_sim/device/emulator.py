@@ -44,6 +44,7 @@ Exit codes: 0 (SIGINT/SIGTERM or ``--duration`` elapsed), 2 bad parameters.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import os
 import random
@@ -336,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     stop: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _f: stop.append(signum))
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1: its stack, runs on
     s = emu.safety_cfg
     print(f'eha_emulator: {opts.host}:{emu.port} UDP (wire v{wire.VERSION}), '
           f'{emu.cfg.rate_hz:g} Hz, load case {emu.cfg.load.case}, boot {emu.boot:#010x}; '
