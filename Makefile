@@ -34,7 +34,7 @@ COLCON_PINS := colcon-common-extensions==0.3.0 ros-jazzy-ament-package==0.16.4 '
 
 PIP := -m pip --disable-pip-version-check --no-input install -q
 
-.PHONY: help venv colcon-venv test-tools demo test test-unit bench
+.PHONY: help venv colcon-venv test-tools test-setup demo test test-unit bench
 
 help:
 	@echo 'make demo   - set up .venv and run the demo (outputs in runs/demo/)'
@@ -105,13 +105,18 @@ demo: venv
 
 # Every test.  EHA_REQUIRE_ROS=1: a test skipped because an import failed (rclpy, rosbags, ...)
 # fails instead (test/conftest.py), so a broken install cannot pass as skips.  The tests whose
-# verdict times nothing (the pure ones and the ROS ones in their own domains) run on both cores
-# (pytest-xdist); the realtime ones one at a time, since their 1 kHz loops need the cores.
-# EHA_RERUN_ROS=1: a failed ROS or realtime test is run once more (colcon test's
-# --retest-until-pass 2; the summary counts it as "rerun"); a pure test never is.
-test: venv colcon-venv test-tools
-	EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 $(VPY) -m pytest -q -n 2 -m 'not realtime' test
+# verdict times nothing (the pure ones and the ROS ones, each in a domain of its own) run in
+# three pytest-xdist workers (a ROS test waits on discovery and processes much of its time:
+# 3 workers take 140 s where 2 take 180 s on the 2-core VM); the realtime ones one at a time,
+# since their 1 kHz loops need the cores.  EHA_RERUN_ROS=1: a failed ROS or realtime test is
+# run once more (colcon test's --retest-until-pass 2; the summary counts it as "rerun" and
+# shows its first failure); a pure test never is.  The three set-ups run side by side.
+test: test-setup
+	EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 $(VPY) -m pytest -q -n 3 --dist worksteal -m 'not realtime' test
 	EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 $(VPY) -m pytest -q -m 'realtime' test
+
+test-setup:
+	@$(MAKE) --no-print-directory -j3 venv colcon-venv test-tools
 
 # The pure tier (markers in pytest.ini): no rclpy/DDS processes, no test over a few seconds.
 test-unit: venv

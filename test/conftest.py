@@ -75,6 +75,19 @@ def pytest_collection_modifyitems(config: Any, items: list[Any]) -> None:
             item.add_marker(pytest.mark.flaky(reruns=1, reruns_delay=1))
 
 
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    """Under EHA_RERUN_ROS=1: why each re-run test failed the first time (the end of its
+    report), so a pass on the second run still shows what went wrong on the first."""
+    reruns = terminalreporter.stats.get('rerun', [])
+    if not reruns:
+        return
+    terminalreporter.section(f'{len(reruns)} re-run: the first failure of each')
+    for rep in reruns:
+        text = getattr(rep, 'longreprtext', '') or str(rep.longrepr)
+        terminalreporter.line(f'{rep.nodeid}:')
+        terminalreporter.line('\n'.join(text.splitlines()[-40:]))
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_make_collect_report(collector: Any) -> Iterator[None]:
     """Module-level ``importorskip`` (the ROS and bag suites) under EHA_REQUIRE_ROS=1."""

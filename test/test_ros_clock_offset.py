@@ -90,7 +90,7 @@ def test_the_loop_tracks_with_the_plant_clock_shifted():
     for r, f in zip(runs, figures):
         p, c = r['pair'].plant, r['pair'].control
         where = f'offset {r["offset"]}: {f}'
-        assert p.rc == 0 and c.rc == 0, (where, p.err[-2000:], c.err[-2000:])
+        assert p.rc == 0 and c.rc == 0, (p.why(), c.why(), where)
         assert p.get('status') == c.get('status') == 'complete', where
         assert p.get('samples_published') == PLANNED, where
         assert c.get('samples_published') == PLANNED, where  # (from the plant's /diagnostics)

@@ -95,7 +95,7 @@ def _figures(r: dict) -> dict:
 def _check_run(r: dict, what: str) -> None:
     p, c = r['pair'].plant, r['pair'].control
     where = f'{what}: {_figures(r)}'
-    assert p.rc == 0 and c.rc == 0, (where, p.err[-2500:], c.err[-2500:])
+    assert p.rc == 0 and c.rc == 0, (p.why(), c.why(), where)
     assert p.get('status') == c.get('status') == 'complete', where
     assert p.get('samples_published') == PLANNED, where
     assert c.get('samples_published') == PLANNED, where  # the plant's /diagnostics, over DDS

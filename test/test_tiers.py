@@ -133,6 +133,11 @@ def test_make_test_reruns_a_failed_ros_test_once_and_a_pure_one_never(tmp_path: 
     # fails twice fails
     assert r.returncode == 1, r.stdout
     assert '2 failed, 2 passed, 3 rerun' in r.stdout, r.stdout
+    # why each failed the first time, though two passed later
+    section = r.stdout.split('3 re-run: the first failure of each', 1)[1]
+    section = section.split('short test summary info', 1)[0]
+    assert section.count('AssertionError: first call') == 2, r.stdout
+    assert 'test_once.py::test_ros_always_fails:' in section, r.stdout
     assert (tmp_path / 'pure.n').read_text() == '1' and (tmp_path / 'ros.n').read_text() == '2'
     for f in ('ros.n', 'rt.n', 'pure.n'):
         (tmp_path / f).unlink()
@@ -148,7 +153,7 @@ def test_make_test_sets_the_requirement() -> None:
     # realtime ones one at a time; each under the requirement, re-running a failed ROS test
     assert len(runs) == 2, runs
     assert all(r.startswith('EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 ') for r in runs), runs
-    assert "-n 2 -m 'not realtime' test" in runs[0], runs
+    assert "-n 3 --dist worksteal -m 'not realtime' test" in runs[0], runs
     assert runs[1].endswith("-m 'realtime' test") and '-n ' not in runs[1], runs
     unit = text.split('\ntest-unit: ', 1)[1].split('\n\n', 1)[0]
     assert "-m 'not ros and not slow and not realtime'" in unit and '-n 2' in unit

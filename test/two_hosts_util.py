@@ -114,6 +114,13 @@ class Side:
     def get(self, key: str, default: Any = None) -> Any:
         return self.result.get(key, default)
 
+    def why(self, n: int = 2500) -> str:
+        """For a failure message: each node's exit code, then ``eha run``'s report of a node
+        that exited non-zero (its log's tail) if there is one, else the end of stderr."""
+        i = self.err.find('exited with code')
+        tail = self.err[max(0, self.err.rfind('\n', 0, i)):][:n] if i >= 0 else self.err[-n:]
+        return f'rc {self.rc}, nodes {self.get("exit_codes")}: {tail}'
+
 
 @dataclass
 class Pair:
