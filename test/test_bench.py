@@ -122,6 +122,12 @@ def test_bench_json(tmp_path):
         assert 100.0 < ex[kind]['rate_hz'] < 1500.0, ex
         assert 0.0 < ex[kind]['cpu_percent_total'] < 400.0, ex
     assert ex['events_batch']['samples_per_message'] == 5
+    rec = ex['events_batch_recorded']  # the same, and a listener on both topics
+    assert 100.0 < rec['rate_hz'] < 1500.0 and set(rec['cpu_percent']) == {
+        'ping', 'pong', 'listen'}, rec
+    assert rec['cpu_percent_total'] == pytest.approx(sum(rec['cpu_percent'].values()), abs=0.2)
+    # it hears every ping and every echo (the stop message included), nothing twice
+    assert 2 * rec['returned'] <= rec['listener_received'] <= 2 * rec['sent'] + 1, rec
     assert ex['cpu_ratio_single_over_events'] > 0.0
     assert set(m['targets']) >= {'default_recorder_0_uncovered', 'controller_step_le_3us'}
     assert m['bench_wall_s'] < 240.0

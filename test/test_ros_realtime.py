@@ -44,7 +44,8 @@ def test_realtime_run_tracks(tmp_path, domain):
     assert m['samples_planned'] == m['samples_published'] == planned, m
     sources = ('fresh', 'buffered', 'uncovered', 'idle', 'safe')
     assert sum(m[f'samples_{s}'] for s in sources) == planned, m  # each sample accounted for
-    assert m['samples_safe'] == 0 and m['samples_idle'] < 50
+    # idle: the samples before the first command the plant accepted (its first answer)
+    assert m['samples_safe'] == 0 and m['samples_idle'] < 50, (err[-3000:], m)
     # the grid is kept whatever the machine does: the published samples over the sim's wall
     # time from its first message to its last, within 1.5 %
     assert abs(m['rate_hz'] - 1000.0) <= PACING_TOL * 1000.0, m

@@ -321,6 +321,9 @@ class _Probe:
         if opts.role == 'pong':
             self.pub = node.create_publisher(self.mtype, 'bench_pong', self.qos)
             node.create_subscription(self.mtype, 'bench_ping', self.on_ping, self.qos)
+        elif opts.role == 'listen':  # the recorder's minimum: every message of both topics
+            node.create_subscription(self.mtype, 'bench_ping', self.on_heard_ping, self.qos)
+            node.create_subscription(self.mtype, 'bench_pong', self.on_heard, self.qos)
         else:
             self.pub = node.create_publisher(self.mtype, 'bench_ping', self.qos)
             self.sub = node.create_subscription(self.mtype, 'bench_pong', self.on_pong,
@@ -337,6 +340,21 @@ class _Probe:
         if st['n'] == 1:
             st['c0'], st['w0'] = time.process_time(), time.monotonic_ns()
         if self.seq(msg) < 0.0:  # the stop message
+            self.out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
+                                       / max(1e-9, (time.monotonic_ns() - st['w0']) * 1e-9))
+            self.out['received'] = st['n']
+            self.done.set_result(True)
+
+    def on_heard(self, _msg: Any) -> None:
+        st = self.st
+        st['n'] += 1
+        if st['n'] == 1:
+            st['c0'], st['w0'] = time.process_time(), time.monotonic_ns()
+
+    def on_heard_ping(self, msg: Any) -> None:
+        self.on_heard(msg)
+        if self.seq(msg) < 0.0:  # the stop message
+            st = self.st
             self.out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
                                        / max(1e-9, (time.monotonic_ns() - st['w0']) * 1e-9))
             self.out['received'] = st['n']
@@ -405,7 +423,7 @@ class _Probe:
 
 def _probe_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog='eha bench --probe')
-    ap.add_argument('role', choices=('ping', 'pong'))
+    ap.add_argument('role', choices=('ping', 'pong', 'listen'))
     ap.add_argument('--executor', choices=_EXECUTORS, required=True)
     ap.add_argument('--duration', type=float, default=2.0)
     ap.add_argument('--rate', type=float, default=1000.0)
@@ -460,7 +478,10 @@ def _stop_procs(procs: list[subprocess.Popen[bytes]]) -> None:
             time.sleep(0.02)
 
 
-def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, Any]:
+def measure_executor(kind: str, duration: float, batch: int = 1,
+                     listener: bool = False) -> dict[str, Any]:
+    """The ping/pong probe; ``listener``: a third process takes every message of both
+    topics, as the recorder takes the loop's two."""
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(_free_domain())
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -473,6 +494,12 @@ def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, An
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
         procs.append(pong)
+        listen = None
+        if listener:
+            listen = subprocess.Popen([*cmd, 'listen', *args], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                      start_new_session=True)
+            procs.append(listen)
         ping = subprocess.Popen([*cmd, 'ping', *args],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
@@ -480,6 +507,7 @@ def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, An
         timeout = duration + 40.0
         out_ping, _ = ping.communicate(timeout=timeout)
         out_pong, _ = pong.communicate(timeout=10.0)
+        out_listen = listen.communicate(timeout=10.0)[0] if listen is not None else b''
     except subprocess.TimeoutExpired:
         return {'error': 'timed out'}
     finally:
@@ -487,10 +515,15 @@ def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, An
     try:
         a = json.loads(out_ping.decode().strip().splitlines()[-1])
         b = json.loads(out_pong.decode().strip().splitlines()[-1])
+        c = json.loads(out_listen.decode().strip().splitlines()[-1]) if listener else None
     except (ValueError, IndexError):
         return {'error': 'no result from the probe processes'}
     cpu = [a.get('cpu_percent'), b.get('cpu_percent')]
-    return {
+    names = ['ping', 'pong']
+    if c is not None:
+        cpu.append(c.get('cpu_percent'))
+        names.append('listen')
+    out = {
         'samples_per_message': batch,
         'rate_hz': _r(a.get('rate_hz')),
         'rtt_p50_us': _r(a.get('rtt_p50_us'), 1),
@@ -500,10 +533,13 @@ def measure_executor(kind: str, duration: float, batch: int = 1) -> dict[str, An
         'reply_gaps_over_ms': a.get('reply_gaps_over_ms'),
         'returned': a.get('returned'),
         'sent': a.get('sent'),
-        'cpu_percent': {'ping': _r(cpu[0], 1), 'pong': _r(cpu[1], 1)},
-        'cpu_percent_total': _r(sum(c for c in cpu if c is not None), 1)
-        if all(c is not None for c in cpu) else None,
+        'cpu_percent': {n: _r(v, 1) for n, v in zip(names, cpu)},
+        'cpu_percent_total': _r(sum(v for v in cpu if v is not None), 1)
+        if all(v is not None for v in cpu) else None,
     }
+    if c is not None:
+        out['listener_received'] = c.get('received')
+    return out
 
 
 def measure_executors(duration: float, batch_duration: float | None = None
@@ -523,6 +559,10 @@ def measure_executors(duration: float, batch_duration: float | None = None
     _err(f'executor probe: events, {batch_duration:g} s of {m}-sample JointTrajectory messages '
          f'at {1000 // m} Hz (the floor of the default loop\'s message rate)')
     out['events_batch'] = measure_executor('events', batch_duration, batch=m)
+    _err(f'executor probe: the same, and a third process taking every message of both '
+         f'topics (the recorder\'s minimum), {batch_duration:g} s')
+    out['events_batch_recorded'] = measure_executor('events', batch_duration, batch=m,
+                                                    listener=True)
     s, e = out['single'].get('cpu_percent_total'), out['events'].get('cpu_percent_total')
     out['cpu_ratio_single_over_events'] = _r(s / e, 2) if s and e else None
     rs, re_ = out['single'].get('rate_hz'), out['events'].get('rate_hz')
