@@ -117,14 +117,11 @@ def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None,
     return run_nodes([factory], args, logger_name)
 
 
-def _spin(nodes: list[Any], stop: list[int]) -> Any:
-    """One EventsExecutor for ``nodes``: real-time priority, the GC frozen, spin until a
-    stop signal, rclpy shutdown or a node that ``finished``; then each node's ``drain``.
-    Returns the executor (kept alive until the nodes are destroyed)."""
+def _spin(executor: Any, nodes: list[Any], stop: list[int]) -> None:
+    """``nodes`` on one EventsExecutor: real-time priority, the GC frozen, spin until a
+    stop signal, rclpy shutdown or a node that ``finished``; then each node's ``drain``."""
     import rclpy
-    from rclpy.experimental import EventsExecutor
 
-    executor = EventsExecutor()
     for node in nodes:
         executor.add_node(node)
     applied = apply_realtime_priority(nodes, nodes[-1].get_logger())
@@ -143,7 +140,6 @@ def _spin(nodes: list[Any], stop: list[int]) -> Any:
         drain = getattr(node, 'drain', None)
         if drain is not None:
             drain(executor, stop)
-    return executor
 
 
 def _close(nodes: list[Any], old: dict[int, Any]) -> None:
@@ -187,6 +183,7 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
     # SIGINT/SIGTERM only set a flag that the spin loop checks: rclpy's default handling
@@ -215,10 +212,12 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
     # `kill -USR1 PID`: every thread's Python stack to stderr, the node running on; what a
     # node that does not stop is doing (the tests send it before they escalate to SIGTERM)
     faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+    executor = None
     try:
         for factory in factories:
             nodes.append(factory(args=args))
-        executor = _spin(nodes, stop)  # noqa: F841 - alive until the nodes are destroyed
+        executor = EventsExecutor()
+        _spin(executor, nodes, stop)
         code = exit_code()
     except ConfigError as exc:
         rclpy.logging.get_logger(logger_name).fatal(f'invalid configuration: {exc}')
@@ -226,5 +225,11 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
     except (KeyboardInterrupt, ExternalShutdownException):
         code = exit_code()
     finally:
+        # the executor lets go of every entity it holds in use before the nodes are
+        # destroyed: held on, a publisher's QoS event handler was finalised only when the
+        # executor was, after its publisher and rclpy were gone, and a node hung there at
+        # exit (a fresh-clone CI run: the reference, in EventHandler.__exit__, killed -9)
+        if executor is not None:
+            executor.shutdown()
         _close(nodes, old)
     return code
