@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -162,7 +163,9 @@ def test_keep_last_readers_lose_the_backlog_and_say_so(tmp_path: Path, procs: Pr
     missing = {k: v for k, v in s['missing_by_topic'].items() if v}
     print({'missing': s['missing_by_topic'], 'dds': s['lost_messages_dds']})
     assert missing and not s['complete']
-    assert 'eha_recorder]: SAMPLES LOST (bag incomplete)' in log  # (ERROR, while running)
+    # the ERROR while running: from a gap in the stamps or from DDS's lost-message event,
+    # whichever the recorder saw first (one message per throttle period)
+    assert re.search(r'eha_recorder\]: (SAMPLES|MESSAGES) LOST \(bag incomplete\)', log), log
     assert 'the bag is INCOMPLETE' in log and all(f'{k} {v}' in log for k, v in missing.items())
     run = load_run(bag)
     f = run.facts

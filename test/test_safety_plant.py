@@ -139,8 +139,11 @@ def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
             assert int(d['position_limited']) > 0
             # ... and one driving back inside passes
             r.u = 0.002
-            time.sleep(0.1)
-            assert 0.002 in _applied_since(lis, time.time_ns() - 50_000_000)
+            t3 = time.time_ns()
+            end = time.monotonic() + 5.0  # (observations come 20 samples a message; a busy
+            while 0.002 not in _applied_since(lis, t3) and time.monotonic() < end:  # host)
+                time.sleep(0.02)
+            assert 0.002 in _applied_since(lis, t3)
 
             # 4. e-stop: latched 0 A, reset refused while asserted, then accepted
             r.u = 0.001

@@ -132,6 +132,14 @@ class ControllerNode(Node):
         cmd, state = self.pub_cmd.get_subscription_count(), self.pub_state.get_subscription_count()
         if cmd < 1 + self._handshake or state < self._wait_subs:
             return
+        # and this side knows the writers it reads: a reader that has not matched a writer
+        # yet drops its messages, so a first preview or a first sample sent before the match
+        # comes only when discovery catches up (50-150 ms of a run without commands, in
+        # fresh-clone CI runs): the reference's writer matched, the plant's series writer
+        # discovered (the graph holds it, so the subscription matches it when created)
+        if self.sub_ref.get_publisher_count() < 1 or self.count_publishers(
+                self.resolve_topic_name(contract.JOINT_STATE_SERIES.name)) < 1:
+            return
         self._ready_timer.cancel()  # (not destroyed inside its own callback)
         self._wait_subs = 0  # matched: nothing to wait for in _on_series
         self._subscribe_state()

@@ -121,9 +121,14 @@ class ReferenceNode(Node):
         n = self.pub.get_subscription_count()
         if n < 1 + self._handshake:
             return
+        # the input's writer discovered too (the graph holds it, so the subscription matches
+        # it when created): a reader created before drops the first samples until discovery
+        # catches up, and t = 0 comes from a late one
+        what = contract.CLOCK if self.lockstep else contract.JOINT_STATE_SERIES
+        if self.count_publishers(self.resolve_topic_name(what.name)) < 1:
+            return
         self._ready_timer.cancel()  # (not destroyed inside its own callback)
         self._subscribe_input()
-        what = contract.CLOCK if self.lockstep else contract.JOINT_STATE_SERIES
         self.get_logger().info(f'start-up: reference has {n} readers, '
                                f'{time.monotonic() - self._t0:.2f} s after start: subscribed '
                                f'to {what.name}')
