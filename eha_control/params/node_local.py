@@ -48,7 +48,9 @@ WAIT_FOR_READERS = Extra(
     "controller's and (realtime) the reference's joint_state_series readers, the "
     "controller for the plant's valve_command reader, the reference for the controller's "
     'reference reader; the controller and the reference subscribe to their input only then, '
-    'so the plant starts once the whole loop and its observers can hear it, with no settling '
+    'and once their participant knows its writer (a reader created before drops its first '
+    'messages until discovery catches up), so the plant starts once the whole loop and its '
+    'observers can hear it, with no settling '
     "time.  -1: off (the plant waits for one joint_state_series reader and the controller's "
     'valve_command writer, then 0.3 s)', -1, 100)
 
