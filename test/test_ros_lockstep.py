@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -126,13 +127,19 @@ def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
                            module='eha_sim.ros.composed')
         try:  # (the node names while they run: the process exits at the end of the run)
             lis.wait_until(C.GROUND_TRUTH.name, lambda m: len(m) >= 1, timeout=90.0)
-            names = {nm for nm, _ns in lis.node.get_node_names_and_namespaces()}
+            # the graph learns node names from each participant's discovery info, which may
+            # come after the first sample on a busy host: ask until they are there
+            want, names = {'eha_sim', 'eha_controller', 'eha_reference'}, set()
+            end = time.monotonic() + 10.0
+            while not want <= names and time.monotonic() < end and proc.proc.poll() is None:
+                names = {nm for nm, _ns in lis.node.get_node_names_and_namespaces()}
+                time.sleep(0.05)
             truth = lis.wait_until(C.GROUND_TRUTH.name, has_sample(last_ns), timeout=90.0)
             ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_sample(last_ns), timeout=10.0)
         finally:
             code = proc.stop()
     assert code == 0, proc.output()[-2000:]
-    assert {'eha_sim', 'eha_controller', 'eha_reference'} <= names, names
+    assert want <= names, names
     x1 = {t // dt_ns: pos[0] for t, pos in series_points(truth).items()}
     assert sorted(x1) == list(range(n))
     np.testing.assert_allclose([x1[k] for k in range(n)], ref.x[:, 0], rtol=0.0, atol=1e-9)
