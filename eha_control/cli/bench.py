@@ -334,26 +334,20 @@ class _Probe:
         return m.position[0] if self.batch == 1 else m.points[0].positions[0]
 
     def on_ping(self, msg: Any) -> None:
-        st = self.st
         self.pub.publish(msg)
-        st['n'] += 1
-        if st['n'] == 1:
-            st['c0'], st['w0'] = time.process_time(), time.monotonic_ns()
-        if self.seq(msg) < 0.0:  # the stop message
-            self.out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
-                                       / max(1e-9, (time.monotonic_ns() - st['w0']) * 1e-9))
-            self.out['received'] = st['n']
-            self.done.set_result(True)
+        self.on_heard_ping(msg)
 
     def on_heard(self, _msg: Any) -> None:
+        """Count a message; the CPU clock starts at the first."""
         st = self.st
         st['n'] += 1
         if st['n'] == 1:
             st['c0'], st['w0'] = time.process_time(), time.monotonic_ns()
 
     def on_heard_ping(self, msg: Any) -> None:
+        """``on_heard``; at ping's stop message, this side's CPU and count, and done."""
         self.on_heard(msg)
-        if self.seq(msg) < 0.0:  # the stop message
+        if self.seq(msg) < 0.0:
             st = self.st
             self.out['cpu_percent'] = (100.0 * (time.process_time() - st['c0'])
                                        / max(1e-9, (time.monotonic_ns() - st['w0']) * 1e-9))

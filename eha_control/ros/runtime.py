@@ -229,7 +229,9 @@ def run_nodes(factories: Sequence[Callable[..., Any]], args: Sequence[str] | Non
         # destroyed: held on, a publisher's QoS event handler was finalised only when the
         # executor was, after its publisher and rclpy were gone, and a node hung there at
         # exit (a fresh-clone CI run: the reference, in EventHandler.__exit__, killed -9)
-        if executor is not None:
-            executor.shutdown()
-        _close(nodes, old)
+        try:
+            if executor is not None:
+                executor.shutdown()
+        finally:
+            _close(nodes, old)
     return code
