@@ -2,8 +2,8 @@
 
 A plant started by itself with ``duration`` (``eha_sim_node -p duration:=1.0``, as on an
 actuator's computer) ends by itself once its run is complete: exit code 0, no signal sent,
-within a few seconds of its summary (it waits for its readers' acknowledgements, 2 s at most
-per topic).  The control side's ``eha run --only control`` ends when the plant's
+within a few seconds of its summary (it waits for its readers' acknowledgements, 3.5 s at most
+in all).  The control side's ``eha run --only control`` ends when the plant's
 ``/diagnostics`` say the run is done, and reports what that side knows: the plant's figures
 from those ``/diagnostics``, the controller's and the reference's, and the monitor's metrics.
 """

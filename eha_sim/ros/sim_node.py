@@ -87,7 +87,12 @@ SECTION = 'eha_sim'
 EXTRAS = PLANT_EXTRAS
 _HANDSHAKE_PERIOD_S = 0.1
 _SETTLE_S = 0.3  #: realtime: let the other endpoint pairs match after ours did
-_ACK_WAIT_S = 2.0  #: at exit: longest wait for the readers' acknowledgement of the samples
+#: at exit: longest wait for the readers' acknowledgement of the samples.  A Fast DDS
+#: reliable writer heartbeats every 3 s, and a reader acknowledges, and asks again for what
+#: it lost, only at a heartbeat: a shorter wait gave a lagging reader no chance to repair
+#: the run's tail (a lockstep test lost its last 37 ground-truth samples, 2 of 24 runs
+#: under load, with 2 s)
+_ACK_WAIT_S = 3.5
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
 ERROR = TransitionCallbackReturn.ERROR
@@ -817,7 +822,7 @@ class PlantNode(LifecycleNode):
     def close(self) -> None:
         """At exit: the summary (if the run started), every reader's acknowledgement of the
         samples published (a reliable writer that goes takes the samples it still holds for
-        a reader that lags with it: at most 2 s for all of them; a reader acknowledges at the
+        a reader that lags with it: at most 3.5 s for all of them; a reader acknowledges at the
         writer's next heartbeat, or by going away), the device safe and closed."""
         if self.started and not self._summary_written:
             self._write_summary()
@@ -833,7 +838,11 @@ class PlantNode(LifecycleNode):
             # two-host run (eha run --only control) that did not see the series stop otherwise
             for pub in (self.pub_series, self.pub_applied, self.pub_truth, self.pub_diag):
                 left = max(0.0, end - time.monotonic())
-                pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+                if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                    self.get_logger().warning(
+                        f'{pub.topic_name}: not every reader acknowledged the last samples '
+                        f'within {_ACK_WAIT_S:g} s of the end; a reader that lags this much '
+                        'loses them when this node goes')
         except (KeyboardInterrupt, RuntimeError) as exc:  # a second stop signal: go now
             self.get_logger().warning(f'not waiting for the readers any longer: {exc!r}')
         try:
