@@ -302,18 +302,18 @@ def stop_processes(procs: dict[str, subprocess.Popen[bytes]], *, finished: bool 
     handling: until it holds every expected sample) before the publishers go.
 
     ``finished``: the plant completed its run; it ends by itself once every reader
-    acknowledged its last samples, and is given up to 4 s for that first, unless
-    ``readers_done``: ``eha run``'s own readers hold the whole run already (the monitor has
-    closed), so the only reader that may still need the writers is the recorder, whose
-    drain comes first anyway.  A reader acknowledges on the writer's heartbeat (every 3 s in
-    Fast DDS), so waiting for the plant would mostly wait for that."""
+    acknowledged its last samples, and is given up to 5 s for that first (its own wait is
+    3.5 s), unless ``readers_done``: ``eha run``'s own readers hold the whole run already
+    (the monitor has closed), so the only reader that may still need the writers is the
+    recorder, whose drain comes first anyway.  A reader acknowledges on the writer's
+    heartbeat (every 3 s in Fast DDS), so waiting for the plant would mostly wait for that."""
     from eha_control.cli.recording import RECORDER_NODE
 
     # a plant that finished its run ends by itself once every reader acknowledged its last
     # samples (it waits for that): let it, so no reader loses the run's tail
     plant = ([p for n, p in procs.items() if n in PLANT_PROCESSES]
              if finished and not readers_done else [])
-    end = time.monotonic() + 4.0
+    end = time.monotonic() + 5.0
     while time.monotonic() < end and any(p.poll() is None for p in plant):
         time.sleep(0.05)
     first = {n: p for n, p in procs.items() if n == RECORDER_NODE}
