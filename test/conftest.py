@@ -19,7 +19,6 @@ the re-runs, and a pure test is never re-run.
 
 from __future__ import annotations
 
-import fcntl
 import os
 import sys
 from collections.abc import Iterable, Iterator
@@ -108,30 +107,14 @@ def pytest_runtest_makereport(item: Any, call: Any) -> Iterator[None]:
 def domain() -> Iterable[int]:
     """A private ROS_DOMAIN_ID in 10-29 for one test: no DDS port of it bound on this host,
     and claimed with a lock file, so two test runs at once (another engineer running these
-    tests too) never share a domain."""
-    from eha_control.cli.bringup import bound_udp_ports
+    tests too) never share a domain (``test/domains.py``)."""
+    from domains import claim, release
 
-    bound = bound_udp_ports()
-    start = os.getpid() % 20
-    for i in range(20):
-        d = 10 + (start + i) % 20
-        base = 7400 + 250 * d
-        if any(p in bound for p in range(base, base + 250)):
-            continue
-        f = open(f'/tmp/eha_ros_test_domain_{d}.lock', 'w')  # noqa: SIM115
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
-            continue
-        try:
-            yield d
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-            f.close()
-        return
-    msg = 'no free ROS_DOMAIN_ID in 10-29 on this host'
-    raise RuntimeError(msg)
+    d, lock = claim(range(10, 30), os.getpid() % 20)
+    try:
+        yield d
+    finally:
+        release(lock)
 
 
 # -- processes ---------------------------------------------------------------------------

@@ -3,7 +3,6 @@ publisher processes on a private ROS domain and namespace, always ended by the c
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import signal
@@ -13,8 +12,6 @@ import time
 import uuid
 from pathlib import Path
 from typing import Any
-
-from eha_control.cli.bringup import bound_udp_ports
 
 REPO = Path(__file__).resolve().parent.parent
 HERE = Path(__file__).resolve().parent
@@ -30,31 +27,17 @@ _claimed: list[Any] = []
 def free_domain() -> int:
     """A domain of ``DOMAIN_RANGE`` whose DDS ports nobody has bound (an ``eha run`` without
     ROS_DOMAIN_ID picks any free domain, so a fixed one can collide with someone's run),
-    claimed with a lock file as conftest's ``domain`` does: ``make test`` runs these tests in
-    several workers, and two that looked at the ports at the same moment took one domain.
-    The claim lasts until this process asks for its next domain (its next test)."""
+    claimed with a lock file as conftest's ``domain`` is (``test/domains.py``): ``make test``
+    runs these tests in several workers, and two that looked at the ports at the same moment
+    took one domain.  The claim lasts until this process asks for its next domain (its next
+    test)."""
+    from domains import claim, release
+
     while _claimed:  # the previous test of this process is over
-        f = _claimed.pop()
-        fcntl.flock(f, fcntl.LOCK_UN)
-        f.close()
-    bound = bound_udp_ports()
-    n = len(DOMAIN_RANGE)
-    start = (os.getpid() + int(time.time())) % n
-    for i in range(n):
-        d = DOMAIN_RANGE[(start + i) % n]
-        base = 7400 + 250 * d
-        if any(p in bound for p in range(base, base + 250)):
-            continue
-        f = open(f'/tmp/eha_ros_test_domain_{d}.lock', 'w')  # noqa: SIM115
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
-            continue
-        _claimed.append(f)
-        return d
-    msg = f'no free ROS_DOMAIN_ID in {DOMAIN_RANGE.start}-{DOMAIN_RANGE.stop - 1} on this host'
-    raise RuntimeError(msg)
+        release(_claimed.pop())
+    d, lock = claim(DOMAIN_RANGE, (os.getpid() + int(time.time())) % len(DOMAIN_RANGE))
+    _claimed.append(lock)
+    return d
 
 
 

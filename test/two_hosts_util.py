@@ -18,7 +18,6 @@ domains, a bag read back into figures, and a pair of network namespaces.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import math
 import os
@@ -42,30 +41,13 @@ FAKETIME_LIB = Path('/usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1')
 @contextlib.contextmanager
 def claim_domain() -> Iterator[int]:
     """A ROS_DOMAIN_ID of 100-119 with none of its DDS ports bound here, locked for the test."""
-    from eha_control.cli.bringup import bound_udp_ports
+    from domains import claim, release
 
-    bound = bound_udp_ports()
-    n = len(DOMAINS)
-    start = os.getpid() % n
-    for i in range(n):
-        d = DOMAINS[(start + i) % n]
-        base = 7400 + 250 * d
-        if any(p in bound for p in range(base, base + 250)):
-            continue
-        f = open(f'/tmp/eha_ros_test_domain_{d}.lock', 'w')  # noqa: SIM115
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
-            continue
-        try:
-            yield d
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-            f.close()
-        return
-    msg = f'no free ROS_DOMAIN_ID in {DOMAINS.start}-{DOMAINS.stop - 1} on this host'
-    raise RuntimeError(msg)
+    d, lock = claim(DOMAINS, os.getpid() % len(DOMAINS))
+    try:
+        yield d
+    finally:
+        release(lock)
 
 
 def side_env(domain: int, *, discovery: str = 'LOCALHOST', udp_only: bool = False,
