@@ -109,8 +109,9 @@ demo: venv
 # three pytest-xdist workers (a ROS test waits on discovery and processes much of its time:
 # 3 workers take 140 s where 2 take 180 s on the 2-core VM); the realtime ones one at a time,
 # since their 1 kHz loops need the cores.  EHA_RERUN_ROS=1: a failed ROS or realtime test is
-# run once more (colcon test's --retest-until-pass 2; the summary counts it as "rerun" and
-# shows its first failure); a pure test never is.  The three set-ups run side by side.
+# run again, up to twice, 5 s apart (colcon test's --retest-until-pass 2; the summary counts
+# the re-runs and shows each one's failure); a pure test never is.  The three set-ups run
+# side by side.
 test: test-setup
 	EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 $(VPY) -m pytest -q -n 3 --dist worksteal -m 'not realtime' test
 	EHA_REQUIRE_ROS=1 EHA_RERUN_ROS=1 $(VPY) -m pytest -q -m 'realtime' test

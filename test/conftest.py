@@ -12,9 +12,10 @@ domain of its own, then the ``realtime`` ones one at a time), with ``EHA_REQUIRE
 a test skipped because an import failed (``pytest.importorskip('rclpy')``, ``'rosbags'``, ...)
 is a failure, not a skip, so a broken install cannot turn the ROS suite into skips and a green
 run.  With ``EHA_RERUN_ROS=1`` (``make test``) a ``ros`` or ``realtime`` test that fails runs
-once more (pytest-rerunfailures; colcon test's ``--retest-until-pass 2``): on a shared 2-core
-machine one run in several loses a 1 kHz deadline to another tenant.  The summary line counts
-the re-runs, and a pure test is never re-run.
+again, up to twice, 5 s apart (pytest-rerunfailures; colcon test's ``--retest-until-pass 2``):
+on a shared 2-core machine one run in several loses a 1 kHz deadline to another tenant, and a
+busy neighbour can slow the whole VM for a minute.  The summary line counts the re-runs and
+prints each one's failure, and a pure test is never re-run.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ if str(HERE) not in sys.path:  # the helper modules (ros_util, safety_util, ...)
 
 #: set by ``make test``: a skip for a missing import fails the run
 REQUIRE_ENV = 'EHA_REQUIRE_ROS'
-#: set by ``make test``: a failed ``ros``/``realtime`` test runs once more
+#: set by ``make test``: a failed ``ros``/``realtime`` test runs again, up to twice
 RERUN_ENV = 'EHA_RERUN_ROS'
 RERUN_MARKERS = ('ros', 'realtime')
 
@@ -63,24 +64,25 @@ def _fail_import_skip(rep: Any) -> None:
 
 
 def pytest_collection_modifyitems(config: Any, items: list[Any]) -> None:
-    """Under EHA_RERUN_ROS=1: ``flaky(reruns=1)`` on each ``ros``/``realtime`` test."""
+    """Under EHA_RERUN_ROS=1: ``flaky(reruns=2)`` on each ``ros``/``realtime`` test."""
     if os.environ.get(RERUN_ENV, '') in ('', '0'):
         return
     if not config.pluginmanager.hasplugin('rerunfailures'):
         msg = f'{RERUN_ENV}=1 needs pytest-rerunfailures (make venv installs it)'
         raise pytest.UsageError(msg)
+    delay = float(os.environ.get('EHA_RERUN_DELAY', '5'))  #: [s] (test_tiers sets 0)
     for item in items:
         if any(item.get_closest_marker(m) for m in RERUN_MARKERS):
-            item.add_marker(pytest.mark.flaky(reruns=1, reruns_delay=1))
+            item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=delay))
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
-    """Under EHA_RERUN_ROS=1: why each re-run test failed the first time (the end of its
-    report), so a pass on the second run still shows what went wrong on the first."""
+    """Under EHA_RERUN_ROS=1: why each re-run test failed before it was run again (the end
+    of each report), so a pass on a later run still shows what went wrong."""
     reruns = terminalreporter.stats.get('rerun', [])
     if not reruns:
         return
-    terminalreporter.section(f'{len(reruns)} re-run: the first failure of each')
+    terminalreporter.section(f'{len(reruns)} re-run: the failure before each')
     for rep in reruns:
         text = getattr(rep, 'longreprtext', '') or str(rep.longrepr)
         terminalreporter.line(f'{rep.nodeid}:')

@@ -113,7 +113,7 @@ def test_make_test_fails_on_a_skip_for_a_missing_import(tmp_path: Path) -> None:
     assert fn.returncode == 1 and '1 failed' in fn.stdout and '1 skipped' in fn.stdout, fn.stdout
 
 
-def test_make_test_reruns_a_failed_ros_test_once_and_a_pure_one_never(tmp_path: Path) -> None:
+def test_make_test_reruns_a_failed_ros_test_twice_and_a_pure_one_never(tmp_path: Path) -> None:
     shutil.copy(HERE / 'conftest.py', tmp_path / 'conftest.py')
     (tmp_path / 'pytest.ini').write_text('[pytest]\nmarkers =\n    ros: r\n    realtime: t\n')
     # each test fails on its first call and passes on its second (a file counts the calls)
@@ -128,13 +128,13 @@ def test_make_test_reruns_a_failed_ros_test_once_and_a_pure_one_never(tmp_path: 
         '@pytest.mark.realtime\ndef test_rt():\n    _second("rt.n")\n\n'
         'def test_pure():\n    _second("pure.n")\n\n'
         '@pytest.mark.ros\ndef test_ros_always_fails():\n    assert False\n')
-    r = _run_pytest(tmp_path, EHA_RERUN_ROS='1')
+    r = _run_pytest(tmp_path, EHA_RERUN_ROS='1', EHA_RERUN_DELAY='0')
     # the two marked ones pass on their re-run; the pure one fails (never re-run); one that
     # fails twice fails
     assert r.returncode == 1, r.stdout
-    assert '2 failed, 2 passed, 3 rerun' in r.stdout, r.stdout
+    assert '2 failed, 2 passed, 4 rerun' in r.stdout, r.stdout  # (the last: twice)
     # why each failed the first time, though two passed later
-    section = r.stdout.split('3 re-run: the first failure of each', 1)[1]
+    section = r.stdout.split('4 re-run: the failure before each', 1)[1]
     section = section.split('short test summary info', 1)[0]
     assert section.count('AssertionError: first call') == 2, r.stdout
     assert 'test_once.py::test_ros_always_fails:' in section, r.stdout
