@@ -78,6 +78,17 @@ def write_params(path: Path, values: dict[str, dict[str, Any]]) -> Path:
     return path
 
 
+def poll(pred: Any, timeout: float = 5.0, period: float = 0.02) -> bool:
+    """``pred()`` asked every ``period`` s until it is true or ``timeout`` s have passed;
+    its last answer."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(period)
+    return bool(pred())
+
+
 class NodeProcess:
     """One node in its own process (own session); output to a log file; ``stop()`` ends it."""
 

@@ -17,7 +17,7 @@ import pytest
 
 from eha_msgs_py import contract as C
 import safety_util
-from ros_util import REPO, NodeProcess, params_with, series_points, write_params
+from ros_util import REPO, NodeProcess, params_with, poll, series_points, write_params
 
 pytest.importorskip('rclpy')
 
@@ -33,15 +33,6 @@ class _Listener(safety_util.Listener):
 def _applied(lis, since_ns=0):
     """{stamp: (current, source)} of the applied_current samples received since ``since_ns``."""
     return series_points(m for t, m in lis.get(C.APPLIED_CURRENT.name) if t >= since_ns)
-
-
-def _wait(pred, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
 
 
 def test_every_lifecycle_transition_through_the_services(tmp_path, domain):
@@ -65,7 +56,7 @@ def test_every_lifecycle_transition_through_the_services(tmp_path, domain):
 
             def call(client, req):
                 fut = client.call_async(req)
-                assert _wait(fut.done, 10.0), f'no answer to {req}'
+                assert poll(fut.done, 10.0), f'no answer to {req}'
                 return fut.result()
 
             def state():
@@ -88,7 +79,7 @@ def test_every_lifecycle_transition_through_the_services(tmp_path, domain):
             for i in range(5):
                 r.pub.publish(r.command((i + 1) * 1_000_000, 0.04))
                 time.sleep(0.01)
-            assert _wait(lambda: int(diag().get('rejected_inactive', 0)) >= 5), diag()
+            assert poll(lambda: int(diag().get('rejected_inactive', 0)) >= 5), diag()
             assert diag()['lifecycle_state'] == 'unconfigured'
 
             assert go('configure').success and state() == 'inactive'
@@ -96,7 +87,7 @@ def test_every_lifecycle_transition_through_the_services(tmp_path, domain):
             assert not lis.get(C.APPLIED_CURRENT.name), 'samples before activate'
 
             assert go('activate').success and state() == 'active'
-            assert _wait(lambda: 0.002 in {u for u, _ in _applied(lis).values()}, 10.0), (
+            assert poll(lambda: 0.002 in {u for u, _ in _applied(lis).values()}, 10.0), (
                 sim.output()[-2000:])
             first = min(_applied(lis))
             assert _applied(lis)[first][0] == 0.0  # (idle until the first horizon)
@@ -104,14 +95,14 @@ def test_every_lifecycle_transition_through_the_services(tmp_path, domain):
             def latched():
                 assert go('deactivate').success and state() == 'inactive'
                 t = time.time_ns() + 50_000_000  # (observation messages hold 20 samples)
-                assert _wait(lambda: len(_applied(lis, t)) >= 100), 'no samples when inactive'
+                assert poll(lambda: len(_applied(lis, t)) >= 100), 'no samples when inactive'
                 after = set(_applied(lis, t).values())
                 assert after == {(0.0, SAFE)}, after  # 0 A, latched, every sample SAFE
 
             latched()
             assert go('activate').success and state() == 'active'
             t = time.time_ns() + 50_000_000
-            assert _wait(lambda: (0.002, 0.0) in set(_applied(lis, t).values())
+            assert poll(lambda: (0.002, 0.0) in set(_applied(lis, t).values())
                          or (0.002, 1.0) in set(_applied(lis, t).values())), 'not enabled again'
             latched()
             d = diag()

@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from ros_util import Listener, params_with, start_nodes, stop_all, write_params
+from ros_util import Listener, params_with, poll, start_nodes, stop_all, write_params
 
 pytest.importorskip('rclpy')
 
@@ -32,15 +32,6 @@ def _series_readers(lis: Listener) -> set[str]:
     return {i.node_name for i in infos}
 
 
-def _wait(pred, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
-
-
 def test_the_series_is_subscribed_only_once_its_writer_is_known(tmp_path, domain):
     pf = write_params(tmp_path / 'p.yaml', params_with())
     handshake = ['-p', 'wait_for_readers:=0']
@@ -50,7 +41,7 @@ def test_the_series_is_subscribed_only_once_its_writer_is_known(tmp_path, domain
         try:
             # every other condition holds: the controller's command writer has its reader,
             # the reference's writer the controller's reader (both nodes are in the graph)
-            assert _wait(lambda: lis.node.count_publishers('/' + C.VALVE_COMMAND.name) >= 1
+            assert poll(lambda: lis.node.count_publishers('/' + C.VALVE_COMMAND.name) >= 1
                          and lis.node.count_publishers('/' + C.REFERENCE.name) >= 1
                          and lis.node.count_subscribers('/' + C.REFERENCE.name) >= 1, 30.0), \
                 {n: p.output()[-1500:] for n, p in procs.items()}
@@ -59,7 +50,7 @@ def test_the_series_is_subscribed_only_once_its_writer_is_known(tmp_path, domain
             series = lis.node.create_publisher(C.JOINT_STATE_SERIES.type,
                                                C.JOINT_STATE_SERIES.name,
                                                C.JOINT_STATE_SERIES.qos())
-            late = _wait(lambda: set(NODES) <= _series_readers(lis), 20.0)
+            late = poll(lambda: set(NODES) <= _series_readers(lis), 20.0)
             after = _series_readers(lis)
             lis.node.destroy_publisher(series)
         finally:
