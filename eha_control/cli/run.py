@@ -247,6 +247,10 @@ class Supervision:
     cpu_end: dict[str, float | None] = field(default_factory=dict)
     cpu_first: dict[str, float | None] = field(default_factory=dict)
     t_first: float | None = None  #: monotonic time the first sample was seen published
+    #: (monotonic time, CPU seconds of each process), every 0.1 s until the first sample is
+    #: seen: the plant's ``/diagnostics`` says so up to a second late, so the CPU window
+    #: starts at the snapshot before the plant's own first-publish time
+    cpu_trace: list[tuple[float, dict[str, float | None]]] = field(default_factory=list)
     caught_up: bool = False  #: the monitor holds every published sample (complete runs)
     t_end: float | None = None  #: monotonic time the sim's summary appeared
 
@@ -278,9 +282,10 @@ def supervise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor,
                 for text in monitor.lifecycle.take_events():
                     print(f'eha run: lifecycle: {text}', file=err)
             count = monitor.samples_published()
-            if count and sup.t_first is None:
-                sup.t_first = now
-                sup.cpu_first = cpu_now(procs)
+            if sup.t_first is None:
+                sup.cpu_trace.append((now, cpu_now(procs)))
+                if count:
+                    sup.t_first, sup.cpu_first = sup.cpu_trace[-1]
             if count > last_count:
                 last_progress = now
             if now - last_print >= 1.0:
@@ -390,13 +395,27 @@ def summarise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor | None,
     return result
 
 
+def _cpu_window_start(sup: Supervision, first_ns: Any) -> tuple[float | None, dict]:
+    """Where the CPU window starts: the last snapshot at or before the plant's first publish
+    (``first_publish_mono_ns``, same host), else the one where ``eha run`` first saw a sample.
+    A short run can end before its first ``/diagnostics`` arrive: the plant's time still
+    places the window."""
+    if isinstance(first_ns, int) and sup.cpu_trace:
+        before = [s for s in sup.cpu_trace if s[0] <= first_ns * 1e-9]
+        return before[-1] if before else sup.cpu_trace[0]
+    return sup.t_first, sup.cpu_first
+
+
 def _cpu(plan: RunPlan, sup: Supervision, summary: dict[str, Any]) -> dict[str, Any]:
     """CPU of every process from the first sample to the loop's end, % of one core; the sim
     measures its own window (it may have exited before ``eha run`` looked)."""
-    wall = (sup.t_end - sup.t_first) if sup.t_first is not None and sup.t_end else None
+    only = getattr(plan.opts, 'only', None)
+    t0, cpu0 = _cpu_window_start(
+        sup, summary.get('first_publish_mono_ns') if only != 'control' else None)
+    wall = (sup.t_end - t0) if t0 is not None and sup.t_end else None
     per: dict[str, float | None] = {}
     for n, c in sup.cpu_end.items():
-        c0 = sup.cpu_first.get(n)
+        c0 = cpu0.get(n)
         per[n] = (100.0 * (c - c0) / wall if c is not None and c0 is not None and wall
                   and wall > 0 else None)
     own = summary.get('cpu_percent')
