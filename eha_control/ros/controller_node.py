@@ -284,7 +284,18 @@ class ControllerNode(Node):
             if len(self._state_rows) >= self._obs_samples:
                 self._publish_state()
         if commands and self.throttle('waiting') and self.loop.waiting:
-            self.get_logger().info(f'{len(self.loop.waiting)} messages wait for the reference')
+            self.get_logger().info(f'{len(self.loop.waiting)} messages wait for the reference: '
+                                   f'{self._reference_held()}')
+
+    def _reference_held(self) -> str:
+        """What the loop holds of the reference against what its oldest waiting message
+        needs, and how many reference writers this reader matched (0: discovery)."""
+        loop, times = self.loop, self.loop.refs.times
+        need = loop.waiting[0][-1][0] + loop.delay * loop.dt_ns + loop.lead_ns
+        held = ('no points' if not times else
+                f'points from {(times[0] - need) * 1e-6:+.1f} to {(times[-1] - need) * 1e-6:+.1f}'
+                ' ms of the first one it needs')
+        return f'{held}; {self.sub_ref.get_publisher_count()} reference writers matched'
 
 
     def _publish_state(self, rows: list[Any] | None = None) -> None:
