@@ -38,9 +38,19 @@ SECOND = ['--ros-args', '--params-file', str(PARAMS), '-r', '__node:=eha_control
           '-r', 'controller_state:=intruder/controller_state']
 
 
+#: ``eha run``'s length: the second controller joins from the loop's first progress line and
+#: must discover the reference's writer before it commands.  A node that joins a running
+#: domain waits for the others' periodic participant announcements (Fast DDS: every 3 s):
+#: measured here, 0.9-1.7 s from its start to its first refused command and once over 2.9 s
+#: (the end of a 5 s run: no command, the test failed); with announcements every 0.5 s it
+#: was 0.06-0.5 s (15 runs each beside two busy processes, notes in the issue)
+DURATION_S = 10.0
+
+
 def _with_second(tmp_path: Path, *sets: str) -> tuple[dict, str]:
-    """``eha run`` (5 s) and a second controller from the loop's first progress line."""
-    duration = 5.0
+    """``eha run`` (``DURATION_S``) and a second controller from the loop's first progress
+    line."""
+    duration = DURATION_S
     with claim_domain() as domain:
         env = side_env(domain)
         run = subprocess.Popen(eha('run', '--duration', str(duration), '--no-record', '--json',
@@ -74,6 +84,8 @@ def _with_second(tmp_path: Path, *sets: str) -> tuple[dict, str]:
             'stroke_contacts')
     print(json.dumps({k: m.get(k) for k in keys}))
     assert 'session eha_controller_b-' in second_out, second_out[-2000:]
+    # (it says what it holds of the reference and how many reference writers it matched)
+    assert m.get('rejected_foreign_session', 0) > 0, (m, second_out[-2000:])
     assert m['status'] == 'complete'
     assert m['controller']['session'].startswith('eha_controller-'), m['controller']
     return m, second_out
@@ -109,24 +121,29 @@ def test_a_silent_commander_hands_over(tmp_path: Path):
     """The first controller stops; 10 ms (command_timeout) later the second takes over."""
     summary = tmp_path / 'summary.json'
     # 10 s: the second controller must start (imports, discovery) while the run goes on,
-    # which took over 4.5 s in a whole-suite run here
+    # which took over 4.5 s in a whole-suite run here.  The first three start with the
+    # handshake on, as ``eha run`` starts them: the loop starts once the first controller
+    # has matched the reference's writer (without it, that took 8 s once in a fresh-clone
+    # CI run and left the second 2 s); the second joins without it, as an intruder would
+    hs = ['-p', 'wait_for_readers:=0']
     sim_args = ['--ros-args', '--params-file', str(PARAMS), '-p', 'duration:=10.0',
-                '-p', f'summary_file:={summary}']
+                '-p', f'summary_file:={summary}', *hs]
     with claim_domain() as domain:
         env = side_env(domain)
         procs = {}
         try:
             procs['sim'] = NodeProc('eha_sim.ros.sim_node', sim_args, env, tmp_path / 'sim.log')
             procs['ref'] = NodeProc('eha_control.ros.reference_node',
-                                    ['--ros-args', '--params-file', str(PARAMS)], env,
+                                    ['--ros-args', '--params-file', str(PARAMS), *hs], env,
                                     tmp_path / 'ref.log')
-            procs['a'] = NodeProc(CONTROLLER, ['--ros-args', '--params-file', str(PARAMS)],
+            procs['a'] = NodeProc(CONTROLLER, ['--ros-args', '--params-file', str(PARAMS), *hs],
                                   env, tmp_path / 'a.log')
             assert procs['sim'].wait_for('commands from controller session', 60), \
                 procs['sim'].output()[-3000:]
             procs['b'] = NodeProc(CONTROLLER, SECOND, env, tmp_path / 'b.log')
             # the second's commands are refused while the first is heard
-            assert procs['sim'].wait_for('(foreign_session', 30), procs['sim'].output()[-3000:]
+            assert procs['sim'].wait_for('(foreign_session', 30), (
+                procs['sim'].output()[-3000:] + procs['b'].output()[-1500:])
             assert procs['a'].stop() == 0
             assert procs['sim'].wait_for('run complete', 30), procs['sim'].output()[-3000:]
             assert procs['sim'].proc.wait(15) == 0  # (a plant run alone ends by itself)
