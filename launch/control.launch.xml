@@ -15,17 +15,23 @@
   <arg name="wait_for_subscribers" default="0"
        description="the controller answers no sample before this many controller_state subscriptions"/>
   <arg name="realtime_priority" default="0" description="SCHED_FIFO priority (1-98); 0: off"/>
+  <!-- the start-up handshake (as eha run starts them): each writer waits for its loop
+       readers and, with the recorder, the recorder's; -1: off -->
+  <arg name="wait_for_readers" default="$(eval '1 if \'$(var record)\' == \'true\' else 0')"
+       description="recorders each writer waits for (start-up handshake; default: 1 with record:=true); -1: off"/>
 
   <node pkg="eha_joint" exec="eha_controller_node" name="eha_controller" output="screen">
     <param from="$(var params_file)"/>
     <param name="use_sim_time" value="$(var use_sim_time)"/>
     <param name="wait_for_subscribers" value="$(var wait_for_subscribers)"/>
+    <param name="wait_for_readers" value="$(var wait_for_readers)"/>
     <param name="realtime_priority" value="$(var realtime_priority)"/>
   </node>
 
   <node pkg="eha_joint" exec="eha_reference_node" name="eha_reference" output="screen">
     <param from="$(var params_file)"/>
     <param name="use_sim_time" value="$(var use_sim_time)"/>
+    <param name="wait_for_readers" value="$(var wait_for_readers)"/>
   </node>
 
   <!-- log times are receipt times on this host's system clock, also in lockstep -->

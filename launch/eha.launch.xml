@@ -25,6 +25,8 @@
     <arg name="duration" value="$(var duration)"/>
     <!-- with the recorder, sample 0 waits for its sim/ground_truth subscription -->
     <arg name="wait_for_subscribers" value="$(eval '1 if \'$(var record)\' == \'true\' else 0')"/>
+    <!-- the start-up handshake: with the recorder, sample 0 waits for its readers too -->
+    <arg name="wait_for_readers" value="$(eval '1 if \'$(var record)\' == \'true\' else 0')"/>
     <arg name="device_host" value="$(var device_host)"/>
     <arg name="device_port" value="$(var device_port)"/>
     <arg name="autostart" value="$(var autostart)"/>

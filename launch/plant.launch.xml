@@ -25,6 +25,8 @@
   <arg name="summary_file" default="" description="write the run summary (JSON) here at the end"/>
   <arg name="wait_for_subscribers" default="0"
        description="sim/ground_truth subscriptions to wait for before sample 0 (1: the control side's recorder)"/>
+  <arg name="wait_for_readers" default="0"
+       description="start-up handshake: sample 0 waits for the controller's and the reference's readers and this many recorders' (1: the control side's recorder); -1: off (one reader, then 0.3 s)"/>
   <arg name="realtime_priority" default="0" description="SCHED_FIFO priority (1-98); 0: off"/>
   <arg name="autostart" default="true"
        description="lifecycle: true = configure and activate by itself; false = wait for ros2 lifecycle set /eha_sim configure, activate"/>
@@ -38,6 +40,7 @@
     <param name="duration" value="$(var duration)"/>
     <param name="summary_file" value="$(var summary_file)"/>
     <param name="wait_for_subscribers" value="$(var wait_for_subscribers)"/>
+    <param name="wait_for_readers" value="$(var wait_for_readers)"/>
     <param name="realtime_priority" value="$(var realtime_priority)"/>
     <param name="autostart" value="$(var autostart)"/>
   </node>
@@ -49,6 +52,7 @@
     <param name="duration" value="$(var duration)"/>
     <param name="summary_file" value="$(var summary_file)"/>
     <param name="wait_for_subscribers" value="$(var wait_for_subscribers)"/>
+    <param name="wait_for_readers" value="$(var wait_for_readers)"/>
     <param name="realtime_priority" value="$(var realtime_priority)"/>
     <param name="device_host" value="$(var device_host)"/>
     <param name="device_port" value="$(var device_port)"/>

@@ -220,7 +220,8 @@ def test_every_node_param_and_file_is_the_packages(name):
 
 def test_each_file_starts_what_it_says():
     """eha = plant + control; the sim or the driver; the recorder only with record:=true;
-    with the recorder the sim waits for its ground-truth subscription."""
+    with the recorder the sim waits for its ground-truth subscription and every writer of
+    the loop for the recorder's readers."""
     def run(name: str, **given: str) -> dict[str, Node]:
         return {n.name: n for n in launch(LAUNCH / name, given)}
 
@@ -235,6 +236,15 @@ def test_each_file_starts_what_it_says():
     assert bare['eha_sim'].exec == 'eha_driver_node'
     assert bare['eha_sim'].params['wait_for_subscribers'] == 0
     assert 'use_sim_time' not in bare['eha_sim'].params
+    # the start-up handshake, as eha run starts the nodes: each writer of the loop waits for
+    # its loop readers and, with the recorder, the recorder's (test_ros_startup)
+    loop = ('eha_sim', 'eha_controller', 'eha_reference')
+    assert [both[n].params['wait_for_readers'] for n in loop] == [1, 1, 1]
+    assert [bare[n].params['wait_for_readers'] for n in loop] == [0, 0, 0]
+    assert run('plant.launch.xml')['eha_sim'].params['wait_for_readers'] == 0
+    assert run('plant.launch.xml', wait_for_readers='1')['eha_sim'].params['wait_for_readers'] == 1
+    ctl = run('control.launch.xml', record='false')
+    assert [ctl[n].params['wait_for_readers'] for n in loop[1:]] == [0, 0]
     assert sorted(run('plant.launch.xml')) == ['eha_sim']
     assert sorted(run('control.launch.xml')) == ['eha_controller', 'eha_recorder',
                                                  'eha_reference']
