@@ -3,9 +3,13 @@
 A plant started by itself with ``duration`` (``eha_sim_node -p duration:=1.0``, as on an
 actuator's computer) ends by itself once its run is complete: exit code 0, no signal sent,
 within a few seconds of its summary (it waits for its readers' acknowledgements, 3.5 s at most
-in all).  The control side's ``eha run --only control`` ends when the plant's
-``/diagnostics`` say the run is done, and reports what that side knows: the plant's figures
-from those ``/diagnostics``, the controller's and the reference's, and the monitor's metrics.
+in all).  It starts with the start-up handshake, as ``plant.launch.xml`` and ``eha run --only
+plant`` start it: without it sample 0 waits for one reader only, and once, in a fresh-clone
+CI run, the 1 s run ended without a command accepted.
+
+The control side's ``eha run --only control`` ends when the plant's ``/diagnostics`` say the
+run is done, and reports what that side knows: the plant's figures from those
+``/diagnostics``, the controller's and the reference's, and the monitor's metrics.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ def test_a_plant_alone_ends_with_its_run_and_the_control_side_with_it(tmp_path: 
         sim = NodeProc('eha_sim.ros.sim_node',
                        ['--ros-args', '--params-file', str(REPO / 'config' / 'eha.yaml'),
                         '-p', 'duration:=1.0', '-p', f'summary_file:={summary}',
-                        '-p', 'wait_for_subscribers:=1'], env, tmp_path / 'sim.log')
+                        '-p', 'wait_for_subscribers:=1', '-p', 'wait_for_readers:=0'], env,
+                       tmp_path / 'sim.log')
         control = subprocess.Popen(
             eha('run', '--only', 'control', '--duration', '1', '--no-record', '--json'),
             env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
