@@ -3,15 +3,9 @@ run ended before its first ``/diagnostics`` reached ``eha run`` (a 1 s bench pha
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import pytest
 
 from eha_control.cli.run import Supervision, _cpu
-
-
-def _plan(only=None):
-    return SimpleNamespace(opts=SimpleNamespace(only=only))
 
 
 def _sup(t_first=None):
@@ -28,7 +22,7 @@ def _sup(t_first=None):
 
 def test_the_window_starts_at_the_plant_first_publish_though_no_sample_was_seen():
     # the run ended before eha run saw a sample: no t_first, yet the plant's clock places it
-    out = _cpu(_plan(), _sup(t_first=None), {'first_publish_mono_ns': int(10.25e9)})
+    out = _cpu(_sup(t_first=None), {}, int(10.25e9))
     # the snapshot at or before 10.25 s is 10.2 s: 0.45 CPU s over 0.9 s wall
     assert out['wall_s'] == pytest.approx(0.9)
     assert out['cpu_percent']['eha_controller'] == pytest.approx(50.0)
@@ -37,16 +31,17 @@ def test_the_window_starts_at_the_plant_first_publish_though_no_sample_was_seen(
 
 def test_a_late_diagnostics_does_not_shorten_the_window():
     # eha run saw the first sample at 10.8 s; the plant published it at 10.0 s
-    out = _cpu(_plan(), _sup(t_first=10.8), {'first_publish_mono_ns': int(10.0e9)})
+    out = _cpu(_sup(t_first=10.8), {}, int(10.0e9))
     assert out['wall_s'] == pytest.approx(1.1)
     assert out['cpu_percent']['eha_controller'] == pytest.approx(50.0)
 
 
 def test_without_the_plant_clock_the_seen_sample_starts_the_window():
-    # the control side of two hosts: the plant's monotonic clock is another host's
-    out = _cpu(_plan('control'), _sup(t_first=10.5), {'first_publish_mono_ns': int(10.0e9)})
+    # the control side of two hosts: the plant's monotonic clock is another host's, so
+    # eha run passes no first_ns
+    out = _cpu(_sup(t_first=10.5), {}, None)
     assert out['wall_s'] == pytest.approx(0.6)
     assert out['cpu_percent']['eha_controller'] == pytest.approx(50.0)
     # nothing seen and no plant clock: no figure, rather than a wrong one
-    out = _cpu(_plan('control'), _sup(t_first=None), {})
+    out = _cpu(_sup(t_first=None), {}, None)
     assert out['cpu_percent']['eha_controller'] is None and out['cpu_percent_total'] is None

@@ -30,6 +30,7 @@ not complete; 2 bad usage or bad parameters; 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import gc
 import json
 import math
@@ -381,7 +382,7 @@ def summarise(plan: RunPlan, procs: dict[str, Proc], monitor: Monitor | None,
     first_ns = summary.get('first_publish_mono_ns') if only != 'control' else None
     result['first_sample_s'] = (first_ns * 1e-9 - t_start) if isinstance(first_ns, int) else (
         (sup.t_first - t_start) if sup.t_first is not None else None)
-    result.update(_cpu(plan, sup, summary))
+    result.update(_cpu(sup, summary, first_ns))
     result['exit_codes'] = {n: p.returncode for n, p in procs.items()}
     result['died'] = sorted(sup.died)
     result['monitor_errors'] = monitor.errors if monitor is not None else 0
@@ -406,12 +407,11 @@ def _cpu_window_start(sup: Supervision, first_ns: Any) -> tuple[float | None, di
     return sup.t_first, sup.cpu_first
 
 
-def _cpu(plan: RunPlan, sup: Supervision, summary: dict[str, Any]) -> dict[str, Any]:
-    """CPU of every process from the first sample to the loop's end, % of one core; the sim
-    measures its own window (it may have exited before ``eha run`` looked)."""
-    only = getattr(plan.opts, 'only', None)
-    t0, cpu0 = _cpu_window_start(
-        sup, summary.get('first_publish_mono_ns') if only != 'control' else None)
+def _cpu(sup: Supervision, summary: dict[str, Any], first_ns: Any) -> dict[str, Any]:
+    """CPU of every process from the first sample (``first_ns``: the plant's first publish on
+    this host's monotonic clock, None from another host) to the loop's end, % of one core;
+    the sim measures its own window (it may have exited before ``eha run`` looked)."""
+    t0, cpu0 = _cpu_window_start(sup, first_ns)
     wall = (sup.t_end - t0) if t0 is not None and sup.t_end else None
     per: dict[str, float | None] = {}
     for n, c in sup.cpu_end.items():
@@ -528,6 +528,9 @@ def main(argv: list[str] | None = None) -> int:
     sup = Supervision(status='interrupted')
     try:
         procs, logs = launch(plan, launcher)
+        # kill -USR1: this process's Python stacks on stderr, and it runs on (as the nodes);
+        # registered after the nodes are forked, so none inherits it
+        faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
         # the monitor after the launch: its DDS participant starts threads, and the node
         # processes are forked from this one (it starts while they build their nodes)
         only = getattr(opts, 'only', None)

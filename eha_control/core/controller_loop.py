@@ -164,8 +164,13 @@ class ControllerLoop:
         """The sample index of a stamp (on the grid from the first sample)."""
         return (stamp - (self.origin_ns or 0)) // self.dt_ns
 
+    def first_needed(self, newest: int) -> int:
+        """The time [ns] of the first reference point the horizon after sample ``newest``
+        needs (its first applied sample, ``lead_s`` ahead)."""
+        return newest + self.delay * self.dt_ns + self.lead_ns
+
     def _horizon_refs(self, newest: int) -> list[RefSample] | None:
-        first = newest + self.delay * self.dt_ns + self.lead_ns
+        first = self.first_needed(newest)
         at, extrapolate = self.refs.at, not self.lockstep
         refs = []
         for i in range(self.horizon):

@@ -291,7 +291,7 @@ class ControllerNode(Node):
         """What the loop holds of the reference against what its oldest waiting message
         needs, and how many reference writers this reader matched (0: discovery)."""
         loop, times = self.loop, self.loop.refs.times
-        need = loop.waiting[0][-1][0] + loop.delay * loop.dt_ns + loop.lead_ns
+        need = loop.first_needed(loop.waiting[0][-1][0])
         held = ('no points' if not times else
                 f'points from {(times[0] - need) * 1e-6:+.1f} to {(times[-1] - need) * 1e-6:+.1f}'
                 ' ms of the first one it needs')
