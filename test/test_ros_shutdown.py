@@ -3,9 +3,11 @@ nodes (SIGINT, SIGTERM, SIGKILL) when it is interrupted."""
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -51,7 +53,19 @@ def test_interrupted_bringup_stops_its_nodes(tmp_path, domain):
             seen += proc.stderr.readline()
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        try:
+            out, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            # (once, three times in a row in a fresh-clone CI run: eha run printed progress
+            # on after the SIGINT) where it is and what its threads block or hold pending,
+            # then its Python stacks (faulthandler, SIGUSR1)
+            masks = _signal_masks(proc.pid)
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+            proc.kill()
+            _out, err = proc.communicate(timeout=10)
+            pytest.fail(f'eha run did not end within 30 s of SIGINT; before it:\n{seen}\n'
+                        f'signal masks: {masks}\nafter it:\n{err[-6000:]}')
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -61,3 +75,15 @@ def test_interrupted_bringup_stops_its_nodes(tmp_path, domain):
         time.sleep(2.0)
         names = {n for n, _ in lis.node.get_node_names_and_namespaces()}
     assert not names & set(MODULES), names
+
+
+def _signal_masks(pid: int) -> dict[str, dict[str, str]]:
+    """Each thread's blocked and pending signals (/proc), by thread name and id."""
+    out = {}
+    for st in Path(f'/proc/{pid}/task').glob('*/status'):
+        with contextlib.suppress(OSError):
+            d = dict(line.split(':\t', 1) for line in st.read_text().splitlines()
+                     if ':\t' in line)
+            out[f'{d["Name"].strip()}/{st.parent.name}'] = {
+                k: d[k].strip() for k in ('SigBlk', 'SigPnd', 'ShdPnd', 'SigCgt') if k in d}
+    return out
