@@ -21,6 +21,7 @@ prints each one's failure, and a pure test is never re-run.
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -155,3 +156,16 @@ def lockstep_bag(tmp_path_factory: pytest.TempPathFactory, offline_run: Any) -> 
 
     return write_run_bag(tmp_path_factory.mktemp('bags') / 'lockstep', offline_run,
                          params_file=config_path('eha.yaml'))
+
+
+# A process started in the background by a non-interactive shell (`cmd &`, nohup) inherits
+# SIGINT ignored, and Python then installs no KeyboardInterrupt handler; every process a test
+# starts would inherit that too, and `eha run` would not stop on the SIGINT the shutdown
+# tests send (test_interrupted_bringup_stops_its_nodes failed three times in a row in two
+# fresh-clone CI runs started with `nohup ... &`).  The suite behaves the same whichever way
+# it is started: Python's handler here, which exec resets to the default in each child.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    except ValueError:  # (not the main thread: nothing to restore from here)
+        pass

@@ -51,6 +51,8 @@ def test_interrupted_bringup_stops_its_nodes(tmp_path, domain):
         t0 = time.monotonic()
         while time.monotonic() - t0 < 60 and 'samples/s' not in seen:
             seen += proc.stderr.readline()
+        waited = f'{time.monotonic() - t0:.1f} s after the start, progress seen: ' + str(
+            'samples/s' in seen)
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         try:
@@ -64,7 +66,8 @@ def test_interrupted_bringup_stops_its_nodes(tmp_path, domain):
             time.sleep(1.0)
             proc.kill()
             _out, err = proc.communicate(timeout=10)
-            pytest.fail(f'eha run did not end within 30 s of SIGINT; before it:\n{seen}\n'
+            pytest.fail(f'eha run did not end within 30 s of SIGINT (sent {waited}); before '
+                        f'it:\n{seen}\n'
                         f'signal masks: {masks}\nafter it:\n{err[-6000:]}')
     finally:
         if proc.poll() is None:
