@@ -33,7 +33,8 @@ from eha_control.core.baselines import make_controller
 from eha_control.core.controller_loop import Command, ControllerLoop
 from eha_control.params.node_local import CONTROLLER_EXTRAS
 from eha_control.ros.parameters import declare_extras, declare_schema, guard_live_changes
-from eha_control.ros.runtime import Throttle, diagnostic_array, run_node, take_clock
+from eha_control.ros.runtime import (Throttle, diagnostic_array, run_node, take_clock,
+                                     writer_known)
 from eha_msgs_py import cdr
 from eha_msgs_py import contract
 
@@ -137,8 +138,8 @@ class ControllerNode(Node):
         # comes only when discovery catches up (50-150 ms of a run without commands, in
         # fresh-clone CI runs): the reference's writer matched, the plant's series writer
         # discovered (the graph holds it, so the subscription matches it when created)
-        if self.sub_ref.get_publisher_count() < 1 or self.count_publishers(
-                self.resolve_topic_name(contract.JOINT_STATE_SERIES.name)) < 1:
+        if (self.sub_ref.get_publisher_count() < 1
+                or not writer_known(self, contract.JOINT_STATE_SERIES.name)):
             return
         self._ready_timer.cancel()  # (not destroyed inside its own callback)
         self._wait_subs = 0  # matched: nothing to wait for in _on_series

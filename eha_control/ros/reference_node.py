@@ -42,7 +42,7 @@ from eha_control import params
 from eha_control.core.remote_clock import RemoteClock
 from eha_control.params.node_local import REFERENCE_EXTRAS
 from eha_control.ros.parameters import declare_extras, declare_schema, guard_live_changes
-from eha_control.ros.runtime import diagnostic_array, run_node, take_clock
+from eha_control.ros.runtime import diagnostic_array, run_node, take_clock, writer_known
 from eha_msgs_py import cdr
 from eha_msgs_py import contract
 
@@ -125,7 +125,7 @@ class ReferenceNode(Node):
         # it when created): a reader created before drops the first samples until discovery
         # catches up, and t = 0 comes from a late one
         what = contract.CLOCK if self.lockstep else contract.JOINT_STATE_SERIES
-        if self.count_publishers(self.resolve_topic_name(what.name)) < 1:
+        if not writer_known(self, what.name):
             return
         self._ready_timer.cancel()  # (not destroyed inside its own callback)
         self._subscribe_input()

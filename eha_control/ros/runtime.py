@@ -22,7 +22,15 @@ from eha_control.params.node_local import REALTIME_PRIORITY
 from eha_control.ros.parameters import ConfigError, param_sources
 
 __all__ = ['ConfigError', 'Throttle', 'apply_realtime_priority', 'diagnostic_array', 'run_node',
-           'run_nodes', 'take_clock']
+           'run_nodes', 'take_clock', 'writer_known']
+
+
+def writer_known(node: Any, topic_name: str) -> bool:
+    """The graph holds a writer of ``topic_name`` (resolved in the node's namespace and
+    remappings): a subscription created now matches it at once, where one created before
+    its participant has discovered the writer drops that writer's first messages until
+    discovery catches up (the start-up handshake waits for this)."""
+    return node.count_publishers(node.resolve_topic_name(topic_name)) >= 1
 
 
 def take_clock(node: Any) -> Callable[[Any], None]:
