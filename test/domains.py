@@ -14,14 +14,13 @@ from typing import IO
 def claim(domains: Sequence[int], start: int) -> tuple[int, IO[str]]:
     """The first domain of ``domains`` from index ``start`` on (wrapping) with no DDS port
     of it bound here and its lock free: (domain, the held lock; ``release`` it)."""
-    from eha_control.cli.bringup import bound_udp_ports
+    from eha_control.cli.bringup import bound_udp_ports, domain_in_use
 
     bound = bound_udp_ports()
     n = len(domains)
     for i in range(n):
         d = domains[(start + i) % n]
-        base = 7400 + 250 * d
-        if any(p in bound for p in range(base, base + 250)):
+        if domain_in_use(d, bound):
             continue
         f = open(f'/tmp/eha_ros_test_domain_{d}.lock', 'w')  # noqa: SIM115 - held by caller
         try:

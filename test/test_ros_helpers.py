@@ -12,7 +12,7 @@ pytest.importorskip('rclpy')
 
 from eha_control import params as P  # noqa: E402
 from eha_control.cli.bringup import (  # noqa: E402
-    RECORDER_NICE, REFERENCE_NICE, choose_domain_id, process_specs, ros_arg)
+    RECORDER_NICE, REFERENCE_NICE, choose_domain_id, domain_in_use, process_specs, ros_arg)
 from eha_control.core.controller_loop import ReferenceBuffer  # noqa: E402
 from eha_control.core.reference import PaperSine  # noqa: E402
 from eha_control.ros.parameters import descriptor, param_sources  # noqa: E402
@@ -141,6 +141,10 @@ def test_process_specs_one_process_and_priority(tmp_path):
 
 def test_domain_and_throttle():
     assert 1 <= choose_domain_id() <= 100
+    # RTPS: domain d's ports are 7400 + 250 d ... + 249 (discovery and user traffic)
+    assert domain_in_use(0, {7400}) and not domain_in_use(0, {7650})
+    assert domain_in_use(1, {7650}) and domain_in_use(1, {7899}) and not domain_in_use(1, {7900})
+    assert not domain_in_use(22, set())
     th = Throttle(10.0)
     assert th('a') and not th('a') and th('b')
 

@@ -83,15 +83,14 @@ _used_domains: set[int] = set()
 
 def _free_domain() -> int:
     """A domain of 70-89 whose DDS ports nobody has bound, not used by this bench yet."""
-    from eha_control.cli.bringup import bound_udp_ports
+    from eha_control.cli.bringup import bound_udp_ports, domain_in_use
 
     bound = bound_udp_ports()
     doms = list(_domains())
     start = os.getpid() % len(doms)
     order = doms[start:] + doms[:start]
     for d in order:
-        base = 7400 + 250 * d
-        if d not in _used_domains and not any(p in bound for p in range(base, base + 250)):
+        if d not in _used_domains and not domain_in_use(d, bound):
             _used_domains.add(d)
             return d
     _used_domains.clear()

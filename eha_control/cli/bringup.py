@@ -23,8 +23,8 @@ from eha_control import params as P
 
 __all__ = ['COMPOSED_PROCESS', 'EMULATOR_PRIORITY', 'PLANT_PROCESSES', 'RUN_OWNED',
            'ProcessSpec', 'bound_udp_ports', 'choose_domain_id', 'cpu_now', 'cpu_seconds',
-           'die_with_parent', 'free_udp_port', 'log_tail', 'process_specs', 'ros_arg',
-           'stop_processes']
+           'die_with_parent', 'domain_in_use', 'free_udp_port', 'log_tail', 'process_specs',
+           'ros_arg', 'stop_processes']
 
 
 #: ``--plant emulator``: the device emulator's SCHED_FIFO priority (0: normal scheduling).
@@ -267,14 +267,23 @@ def bound_udp_ports() -> set[int]:
     return ports
 
 
+#: the RTPS port mapping (DDSI-RTPS 9.6.1.1): domain d's ports are PB + DG d ... + DG - 1
+_PORT_BASE, _DOMAIN_GAIN = 7400, 250
+
+
+def domain_in_use(domain: int, bound: set[int]) -> bool:
+    """Any of ``domain``'s DDS discovery/user ports among ``bound`` (``bound_udp_ports``)."""
+    base = _PORT_BASE + _DOMAIN_GAIN * domain
+    return any(p in bound for p in range(base, base + _DOMAIN_GAIN))
+
+
 def choose_domain_id() -> int:
     """A ROS_DOMAIN_ID whose DDS discovery/user ports nobody has bound here (1-100)."""
     bound = bound_udp_ports()
     start = os.getpid() % 100
     for i in range(100):
         d = 1 + (start + i) % 100
-        base = 7400 + 250 * d
-        if not any(p in bound for p in range(base, base + 250)):
+        if not domain_in_use(d, bound):
             return d
     return 1 + start
 
