@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import time
 
 import numpy as np
 import pytest
 
 from ros_util import (MODULES, REPO, STABLE_SETS, Listener, eha_run_cmd, has_sample,
-                      params_with, ros_env, series_points, start_nodes, stop_all, write_params)
+                      params_with, poll, ros_env, series_points, start_nodes, stop_all,
+                      write_params)
 
 pytest.importorskip('rclpy')
 
@@ -130,10 +130,12 @@ def test_one_process_lockstep_equals_offline_simulate(tmp_path, domain):
             # the graph learns node names from each participant's discovery info, which may
             # come after the first sample on a busy host: ask until they are there
             want, names = {'eha_sim', 'eha_controller', 'eha_reference'}, set()
-            end = time.monotonic() + 10.0
-            while not want <= names and time.monotonic() < end and proc.proc.poll() is None:
-                names = {nm for nm, _ns in lis.node.get_node_names_and_namespaces()}
-                time.sleep(0.05)
+
+            def named() -> bool:  # (the names seen while the process runs)
+                names.update(nm for nm, _ns in lis.node.get_node_names_and_namespaces())
+                return want <= names or proc.proc.poll() is not None
+
+            poll(named, 10.0, 0.05)
             truth = lis.wait_until(C.GROUND_TRUTH.name, has_sample(last_ns), timeout=90.0)
             ctrl = lis.wait_until(C.CONTROLLER_STATE.name, has_sample(last_ns), timeout=10.0)
         finally:

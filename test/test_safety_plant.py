@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from ros_util import series_points
+from ros_util import poll, series_points
 from safety_util import (REPO, STABLE_SETS, Listener, Proc, Responder, diag_values,
                          params_with, write_params)
 
@@ -139,11 +139,8 @@ def test_plant_safety_layer_fuzz_limits_estop(tmp_path):
             assert int(d['position_limited']) > 0
             # ... and one driving back inside passes
             r.u = 0.002
-            t3 = time.time_ns()
-            end = time.monotonic() + 5.0  # (observations come 20 samples a message; a busy
-            while 0.002 not in _applied_since(lis, t3) and time.monotonic() < end:  # host)
-                time.sleep(0.02)
-            assert 0.002 in _applied_since(lis, t3)
+            t3 = time.time_ns()  # (observations come 20 samples a message; a busy host)
+            assert poll(lambda: 0.002 in _applied_since(lis, t3), 5.0)
 
             # 4. e-stop: latched 0 A, reset refused while asserted, then accepted
             r.u = 0.001
